@@ -27,6 +27,7 @@ import types
 
 import numpy as np
 import torch
+import vizdoom
 import torch.nn as nn
 import torch.nn.functional as F
 
@@ -54,7 +55,17 @@ GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice
 STATUS_SECONDS = 10
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
+MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
+MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
+DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
+PLOT_SMOOTH = 20               # episodes in the plots' moving average
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items"]
+
+
+# What a dying or dead engine raises; the worker restarts its game on any of these.
+ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorException,
+                 vizdoom.ViZDoomIsNotRunningException, vizdoom.MessageQueueException,
+                 vizdoom.SharedMemoryException)
 
 
 def fail(message):
@@ -112,7 +123,6 @@ def wad_path(task):
     wad = TASKS[task]["wad"]
     if os.path.isabs(wad):
         return wad
-    import vizdoom
     return os.path.join(vizdoom.scenarios_path, wad)
 
 
@@ -125,8 +135,8 @@ class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics."""
 
     def __init__(self, task, seed):
-        import vizdoom as vzd
-        self.vzd, self.spec = vzd, TASKS[task]
+        vzd = vizdoom
+        self.spec = TASKS[task]
         self.rng = np.random.default_rng(seed)
         game = vzd.DoomGame()
         game.load_config(os.path.join(SCENARIOS, self.spec["cfg"]))
@@ -172,15 +182,12 @@ class MasterSlaveNet(nn.Module):
 
     def __init__(self, action_sizes):
         super().__init__()
-        layers, channels = [], FRAME_STACK
-        for _ in range(4):
-            layers += [nn.Conv2d(channels, CONV_CHANNELS, 3, stride=2, padding=1), nn.ELU()]
-            channels = CONV_CHANNELS
-        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        channels = [FRAME_STACK] + [CONV_CHANNELS] * 4
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(channels, channels[1:]))
         side = HEIGHT
-        for _ in range(4):
+        for _ in self.convs:
             side = (side + 1) // 2
-        self.lstm = nn.LSTMCell(CONV_CHANNELS * side * side, LSTM_SIZE)
+        self.lstm = nn.LSTM(CONV_CHANNELS * side * side, LSTM_SIZE)
         # One decision network per task: policy logits over its own actions, then the value.
         self.heads = nn.ModuleDict({t: nn.Linear(LSTM_SIZE, n + 1) for t, n in action_sizes.items()})
         with torch.no_grad():
@@ -189,15 +196,31 @@ class MasterSlaveNet(nn.Module):
                 head.bias.zero_()
 
     def perception(self):
-        return list(self.cnn.parameters()) + list(self.lstm.parameters())
+        return list(self.convs.parameters()) + list(self.lstm.parameters())
+
+    def cnn(self, frames):
+        """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
+        x = frames.float().mul_(1.0 / 255.0)
+        for conv in self.convs:
+            x = F.elu(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
+        return x.flatten(1)
 
     def perceive(self, frames, state):
-        """Frames (B, 4, H, W) uint8 and an LSTM state for each row -> the next LSTM state."""
-        return self.lstm(self.cnn(frames.float().div_(255.0)), state)
+        """One step of the perception network: frames (1, 4, H, W) and LSTM state (h, c) -> new (h, c)."""
+        lstm = self.lstm
+        return torch.lstm_cell(self.cnn(frames), state, lstm.weight_ih_l0, lstm.weight_hh_l0,
+                               lstm.bias_ih_l0, lstm.bias_hh_l0)
+
+    def perceive_rollout(self, frames, state):
+        """The perception network over a rollout (n, 4, H, W) from the LSTM state at its start -> h (n, 256)."""
+        h, c = state
+        out, _ = self.lstm(self.cnn(frames)[:, None], (h[None], c[None]))
+        return out[:, 0]
 
     def decide(self, h, task):
         """Decision network of `task`: (policy logits, value)."""
-        out = self.heads[task](h)
+        head = self.heads[task]
+        out = F.linear(h, head.weight, head.bias)
         return out[:, :-1], out[:, -1]
 
 
@@ -264,88 +287,143 @@ def thresholds(target, threads, master_steps):
 # ---------------------------------------------------------------------------
 # Algorithm 1: Master-Slave Curriculum Learning (one worker thread)
 # ---------------------------------------------------------------------------
-def worker(run, thread_id, task):
-    """One asynchronous actor-learner of Algorithm 1 playing `task` until T_i passes Threshold_i."""
+def start_game(run, task, seed):
+    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
+    for attempt in range(1, MAX_GAME_STARTS + 1):
+        try:
+            return run.make_env(task, seed + attempt - 1)
+        except ENGINE_ERRORS as error:
+            if attempt == MAX_GAME_STARTS or run.stop.is_set():
+                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
+            time.sleep(0.5)
+
+
+def close_quietly(env):
+    try:
+        env.close()
+    except ENGINE_ERRORS:
+        pass
+
+
+def worker(run, thread_id, task, phase="train"):
+    """One asynchronous actor-learner of Algorithm 1 playing `task` until T_i passes Threshold_i.
+
+    phase "env" steps the game with random actions and "act" adds the policy's forward pass;
+    both learn nothing and exist for --benchmark.
+    """
     torch.set_num_threads(1)
     seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
     generator = torch.Generator().manual_seed(seed)
-    env = run.make_env(task, seed)
+    if thread_id in run.rng_states:
+        generator.set_state(run.rng_states[thread_id])
+    run.generators[thread_id] = generator
+    env = start_game(run, task, seed)
+    with run.lock:
+        run.ready += 1
     local = MasterSlaveNet({task: TASKS[task]["n_actions"]})              # thread-specific theta'
     local_flat = parameter_groups(local)
     local_params = local.perception() + list(local.heads[task].parameters())
     sizes = [local_flat["perception"].numel(), local_flat[task].numel()]
-    shared, scale = run.shared, TASKS[task]["reward_scale"]
-    frames_buf = np.zeros((T_MAX, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
+    shared, scale, n_actions = run.shared, TASKS[task]["reward_scale"], TASKS[task]["n_actions"]
+    frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
-    stack = np.empty((FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
+    timer = run.timers[thread_id]
+    clock = time.perf_counter
 
     def new_episode():
-        stack[:] = env.reset()
+        first = env.reset()
+        frames[0] = first                      # a new episode's stack repeats its first frame
         zero = torch.zeros(1, LSTM_SIZE)
         return (zero, zero.clone()), 0.0, 0
 
     state, episode_reward, episode_length = new_episode()
+    bad_in_a_row = 0
     try:
         while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
             local_flat["perception"].copy_(shared["perception"])      # synchronise theta^p' = theta^p
             local_flat[task].copy_(shared[task])                      # and theta_i^d' = theta_i^d
             start_state, done, n = state, False, 0
-            with torch.no_grad():
+            try:
                 while not done and n < T_MAX:                         # "until terminal s_t or t - t_start == t_max"
-                    frames_buf[n] = stack
-                    state = local.perceive(torch.from_numpy(frames_buf[n:n + 1]), state)
-                    logits, _ = local.decide(state[0], task)
-                    actions[n] = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
-                    reward, done, frame = env.step(int(actions[n]))
-                    rewards[n] = reward * scale
+                    t0 = clock()
+                    if phase == "env":
+                        action = int(torch.randint(n_actions, (1,), generator=generator))
+                    else:
+                        with run.compute, torch.no_grad():
+                            state = local.perceive(torch.from_numpy(frames[n:n + 1]), state)
+                            logits, _ = local.decide(state[0], task)
+                            action = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
+                    t1 = clock()
+                    reward, done, frame = env.step(action)            # a_t, then r_t and s_t+1
+                    timer["forward"] += t1 - t0
+                    timer["env"] += clock() - t1
+                    actions[n], rewards[n] = action, reward * scale
                     episode_reward += reward
                     n += 1
                     if not done:
-                        stack[:-1] = stack[1:]
-                        stack[-1] = frame
-                if done:
-                    bootstrap = 0.0                                   # R = 0 for terminal s_t
-                else:                                                 # R = V(s_t; theta^p', theta_i^d')
-                    h, _ = local.perceive(torch.from_numpy(stack[None]), state)
-                    bootstrap = local.decide(h, task)[1].item()
-            returns = torch.from_numpy(n_step_returns(rewards[:n], bootstrap))
-            # Recompute the rollout with gradients: the CNN on all n frames at once, the LSTM
-            # unrolled from the state saved at t_start. Same theta' throughout, so same gradient.
-            features = local.cnn(torch.from_numpy(frames_buf[:n]).float().div_(255.0))
-            h, c = start_state
-            hs = []
-            for t in range(n):
-                h, c = local.lstm(features[t:t + 1], (h, c))
-                hs.append(h)
-            logits, values = local.decide(torch.cat(hs), task)
-            loss = a3c_loss(logits, values, torch.from_numpy(actions[:n]), returns)
-            grads = torch.autograd.grad(loss, local_params)
-            flat = torch.cat([g.reshape(-1) for g in grads])
-            norm = flat.norm().item()
-            if not math.isfinite(norm):
-                run.bad_updates[task] += 1
-            else:
-                if norm > GRAD_CLIP:
-                    flat.mul_(GRAD_CLIP / norm)
-                d_perception, d_head = flat.split(sizes)
+                        frames[n, :-1] = frames[n - 1, 1:]
+                        frames[n, -1] = frame
+            except ENGINE_ERRORS as error:                            # the game died: restart it, drop the rollout
+                close_quietly(env)
                 with run.lock:
-                    run.counters["T"] += n                            # Algorithm 1: T <- T + 1 per step
-                    run.counters[task] += n                           # and T_i <- T_i + 1
-                    T, T_i = run.counters["T"], run.counters[task]
-                eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
-                eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
-                run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
-                run.optimizers[task].step([d_head], eta_i)                 # and of theta_i^d
+                    run.restarts[task] += 1
+                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+                      file=sys.stderr, flush=True)
+                env = start_game(run, task, seed + 7919 * run.restarts[task])
+                state, episode_reward, episode_length = new_episode()
+                continue
+            with run.lock:
+                run.counters["T"] += n                                # Algorithm 1: T <- T + 1 per step
+                run.counters[task] += n                               # and T_i <- T_i + 1
+                T, T_i = run.counters["T"], run.counters[task]
             episode_length += n
+            if phase == "train":
+                t0 = clock()
+                with run.compute:
+                    if done:
+                        bootstrap = 0.0                               # R = 0 for terminal s_t
+                    else:                                             # R = V(s_t; theta^p', theta_i^d')
+                        with torch.no_grad():
+                            h, _ = local.perceive(torch.from_numpy(frames[n:n + 1]), state)
+                            bootstrap = local.decide(h, task)[1].item()
+                    returns = torch.from_numpy(n_step_returns(rewards[:n], bootstrap))
+                    # Recompute the rollout with gradients: the CNN on all n frames at once, the LSTM
+                    # unrolled from the state saved at t_start. Same theta' throughout, so same gradient.
+                    h = local.perceive_rollout(torch.from_numpy(frames[:n]), start_state)
+                    logits, values = local.decide(h, task)
+                    loss = a3c_loss(logits, values, torch.from_numpy(actions[:n]), returns)
+                    grads = torch.autograd.grad(loss, local_params)
+                    flat = torch.cat([g.reshape(-1) for g in grads])
+                    norm = flat.norm().item()
+                    t1 = clock()
+                    if math.isfinite(norm):
+                        bad_in_a_row = 0
+                        if norm > GRAD_CLIP:
+                            flat.mul_(GRAD_CLIP / norm)
+                        d_perception, d_head = flat.split(sizes)
+                        eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
+                        eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
+                        run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
+                        run.optimizers[task].step([d_head], eta_i)                 # and of theta_i^d
+                    else:                                             # never applied; too many in a row stops the run
+                        bad_in_a_row += 1
+                        with run.lock:
+                            run.bad_updates[task] += 1
+                        if bad_in_a_row >= MAX_BAD_UPDATES:
+                            raise FloatingPointError(f"{bad_in_a_row} non-finite gradients in a row")
+                timer["backward"] += t1 - t0
+                timer["update"] += clock() - t1
             if done:
                 run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
                 state, episode_reward, episode_length = new_episode()
+            else:
+                frames[0] = frames[n]
     except BaseException as error:                                    # noqa: BLE001 - reported by main
         run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
         run.stop.set()
     finally:
-        env.close()
+        close_quietly(env)
 
 
 # ---------------------------------------------------------------------------
@@ -357,16 +435,17 @@ def build_shared(tasks, seed):
     net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})
     shared = parameter_groups(net)
     optimizers = {name: SharedRMSProp([flat]) for name, flat in shared.items()}
-    return net, shared, optimizers
+    return shared, optimizers
 
 
 def save_checkpoint(run):
-    """Model, RMSProp statistics and counters, written to a temporary file and renamed."""
+    """Model, RMSProp statistics, counters and RNG states, written to a temporary file and renamed."""
     with run.lock:
         counters = dict(run.counters)
     state = {"config": run.config, "counters": counters,
              "params": {k: v.clone() for k, v in run.shared.items()},
-             "rmsprop_g": {k: o.g[0].clone() for k, o in run.optimizers.items()}}
+             "rmsprop_g": {k: o.g[0].clone() for k, o in run.optimizers.items()},
+             "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
     path = os.path.join(run.dir, "checkpoint.pt")
     tmp = path + ".tmp"
     torch.save(state, tmp)
@@ -380,9 +459,12 @@ def load_checkpoint(path):
         fail(f"checkpoint not found: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        state["config"]["target"], state["params"]["perception"]
+        tasks = state["config"]["tasks"]
+        missing = {"perception", *tasks} - set(state["params"])
+        if missing or set(tasks) - set(TASKS):
+            raise ValueError(f"it lacks {sorted(missing)}")
     except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
-        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__})")
+        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
     return state
 
 
@@ -395,30 +477,58 @@ def status_line(run, started, last):
     parts = [f"[{now - started:7.0f}s] T={counters['T']} {rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s"]
     for task in run.config["tasks"]:
         recent = run.recent[task]
-        mean = f"{np.mean(recent):.1f}" if recent else "-"
+        mean = f"{np.mean(recent):.2f}" if recent else "-"
         lr = anneal(run.config["lr_heads"][task], counters[task], run.thresholds[task])
-        bad = f" bad={run.bad_updates[task]}" if run.bad_updates[task] else ""
-        parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{bad}")
+        faults = "".join(f" {name}={counts[task]}" for name, counts in
+                         (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
+        parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
     return " | ".join(parts), (now, counters["T"])
 
 
-def train(config, make_env=DoomTask, resume_state=None, quiet=False):
-    """Algorithm 1: start the workers, report, checkpoint, and return the final counters."""
+def new_run(config, make_env, resume_state=None, threads=None):
+    """Everything the workers share: weights, RMSProp, counters, locks, logs (Algorithm 1's globals)."""
     tasks = config["tasks"]
-    threads = assign_threads(config["target"], config["subtasks"], config["threads"])
-    net, shared, optimizers = build_shared(tasks, config["seed"])
+    shared, optimizers = build_shared(tasks, config["seed"])
     counters = {"T": 0, **{t: 0 for t in tasks}}
+    rng_states = {}
     if resume_state is not None:
         for name, flat in shared.items():
             flat.copy_(resume_state["params"][name])
             optimizers[name].g[0].copy_(resume_state["rmsprop_g"][name])
         counters.update(resume_state["counters"])
-    run = types.SimpleNamespace(
+        rng_states = resume_state.get("rng_states", {})
+    threads = threads or config["thread_tasks"]
+    return types.SimpleNamespace(
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
-        lock=threading.Lock(), stop=threading.Event(), errors=[],
+        threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
+        compute=threading.BoundedSemaphore(os.cpu_count() or 1),   # no more compute threads than cores
+        rng_states=rng_states, generators={},
+        timers=[collections.defaultdict(float) for _ in threads], ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
-        bad_updates=collections.Counter())
+        bad_updates=collections.Counter(), restarts=collections.Counter(), log_episode=lambda *a: None)
+
+
+def run_workers(run, phase="train", on_tick=None):
+    """Start one worker per thread, call on_tick about every 0.25 s, and return when all have stopped."""
+    workers = [threading.Thread(target=worker, args=(run, i, task, phase), daemon=True, name=f"worker-{i}-{task}")
+               for i, task in enumerate(run.threads)]
+    for w in workers:
+        w.start()
+    try:
+        while any(w.is_alive() for w in workers):
+            time.sleep(0.25)
+            if on_tick:
+                on_tick()
+    finally:
+        run.stop.set()
+        for w in workers:
+            w.join()
+
+
+def train(config, make_env=DoomTask, resume_state=None, quiet=False):
+    """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters."""
+    run = new_run(config, make_env, resume_state)
     csv_path = os.path.join(run.dir, "episodes.csv")
     new_file = not os.path.exists(csv_path)
     csv_file = open(csv_path, "a", newline="")
@@ -429,77 +539,205 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
 
     def log_episode(task, thread_id, reward, length, measures):
         with run.lock:
-            row = dict(wall_time=f"{time.time() - started:.1f}", task=task, thread=thread_id,
-                       T=run.counters["T"], T_i=run.counters[task], reward=reward, length=length, **measures)
-            writer.writerow(row)
+            writer.writerow(dict(wall_time=f"{time.time() - started:.1f}", task=task, thread=thread_id,
+                                 T=run.counters["T"], T_i=run.counters[task], reward=f"{reward:.4g}",
+                                 length=length, **measures))
             csv_file.flush()
             run.recent[task].append(reward)
 
-    run.log_episode = log_episode
-    workers = [threading.Thread(target=worker, args=(run, i, task), daemon=True, name=f"worker-{i}-{task}")
-               for i, task in enumerate(threads)]
-    for w in workers:
-        w.start()
-    last_status, last_checkpoint = (started, counters["T"]), started
-    try:
-        while any(w.is_alive() for w in workers):
-            time.sleep(0.25)
-            now = time.time()
-            if now - last_status[0] >= STATUS_SECONDS:
-                line, last_status = status_line(run, started, last_status)
-                if not quiet:
-                    print(line, flush=True)
-            if now - last_checkpoint >= CHECKPOINT_SECONDS:
-                save_checkpoint(run)
-                last_checkpoint = now
-    finally:
+    def on_signal(signum, _frame):
+        if run.signal is not None:          # a second Ctrl-C: leave now; the last checkpoint is intact
+            os._exit(128 + signum)
+        run.signal = signum
         run.stop.set()
-        for w in workers:
-            w.join()
+        print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
+              f"(again to quit at once)", file=sys.stderr, flush=True)
+
+    clock = {"status": (started, run.counters["T"]), "checkpoint": started}
+
+    def on_tick():
+        now = time.time()
+        if now - clock["status"][0] >= STATUS_SECONDS:
+            line, clock["status"] = status_line(run, started, clock["status"])
+            if not quiet:
+                print(line, flush=True)
+        if now - clock["checkpoint"] >= CHECKPOINT_SECONDS:
+            save_checkpoint(run)
+            clock["checkpoint"] = now
+
+    run.log_episode = log_episode
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    start_counters = dict(run.counters)
+    try:
+        run_workers(run, "train", on_tick)
+    finally:
         path = save_checkpoint(run)
         csv_file.close()
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    if not quiet:
+        line = status_line(run, started, (started, start_counters["T"]))[0]
+        print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
+        print(f"checkpoint: {path}", flush=True)
     if run.errors:
         raise RuntimeError("; ".join(run.errors))
-    if not quiet:
-        print(status_line(run, started, (started, 0))[0].replace(" steps/s", " steps/s (mean)"), flush=True)
-        print(f"checkpoint: {path}", flush=True)
-    return dict(run.counters)
+    return dict(run.counters), run
 
 
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
 def evaluate(state, episodes, seed, make_env=DoomTask):
-    """Play the checkpoint's target task for `episodes` episodes; return reward and measures per episode."""
+    """Play the checkpoint's target task for `episodes` episodes; return reward, length and measures of each."""
     config = state["config"]
     task = config["target"]
     net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in config["tasks"]})
-    groups = parameter_groups(net)
-    for name, flat in groups.items():
+    for name, flat in parameter_groups(net).items():
         flat.copy_(state["params"][name])
     env = make_env(task, seed)
     generator = torch.Generator().manual_seed(seed)
+    frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     results = []
-    stack = np.empty((FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     try:
         with torch.no_grad():
             for _ in range(episodes):
-                stack[:] = env.reset()
-                h = torch.zeros(1, LSTM_SIZE)
-                hc, total, done = (h, h.clone()), 0.0, False
+                frames[0] = env.reset()
+                zero = torch.zeros(1, LSTM_SIZE)
+                state_hc, total, length, done = (zero, zero.clone()), 0.0, 0, False
                 while not done:
-                    hc = net.perceive(torch.from_numpy(stack[None]), hc)
-                    logits, _ = net.decide(hc[0], task)
+                    state_hc = net.perceive(torch.from_numpy(frames), state_hc)
+                    logits, _ = net.decide(state_hc[0], task)
                     action = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
                     reward, done, frame = env.step(action)
-                    total += reward
+                    total, length = total + reward, length + 1
                     if not done:
-                        stack[:-1] = stack[1:]
-                        stack[-1] = frame
-                results.append({"reward": total, **env.measures()})
+                        frames[0, :-1] = frames[0, 1:].copy()
+                        frames[0, -1] = frame
+                results.append({"reward": total, "length": length, **env.measures()})
     finally:
-        env.close()
+        close_quietly(env)
     return results
+
+
+def evaluation_table(paths, episodes, seed, out):
+    """Table 1: one row per checkpoint with mean and standard deviation of reward, Frag and Items."""
+    states = [load_checkpoint(p) for p in paths]
+    targets = {s["config"]["target"] for s in states}
+    if len(targets) > 1:
+        fail(f"--eval checkpoints play different targets ({', '.join(sorted(targets))}); give one target's")
+    if os.path.exists(out):
+        fail(f"{out} exists; choose another --out for the evaluation table")
+    task = targets.pop()
+    measures = ["reward"] + [m for m in ("kills", "items", "health") if m in TASKS[task]["measures"]]
+    label = {"reward": "Reward", "kills": "Frag", "items": "Items", "health": "Health"}
+    rows = []
+    for path, state in zip(paths, states):
+        results = evaluate(state, episodes, seed)
+        config = state["config"]
+        row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
+               "steps": state["counters"]["T"], "episodes": episodes}
+        for m in measures:
+            values = np.array([r[m] for r in results], dtype=float)
+            row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
+        rows.append(row)
+    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}")
+    print(f"{'agent':40s} " + " ".join(f"{label[m]:>16s}" for m in measures))
+    for row in rows:
+        name = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
+        print(f"{name:40s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
+    with open(out, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"table: {out}")
+
+
+# ---------------------------------------------------------------------------
+# Figures 4-6: learning curves from episodes.csv
+# ---------------------------------------------------------------------------
+def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
+    """Reward against agent steps T_i, one panel per task, one line per run (moving average of episodes)."""
+    curves = {}
+    for run_dir in run_dirs:
+        path = os.path.join(run_dir, "episodes.csv")
+        if not os.path.isfile(path):
+            fail(f"{path} not found; --plot takes run folders")
+        with open(os.path.join(run_dir, "config.json")) as f:
+            config = json.load(f)
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
+        for task in config["tasks"]:
+            points = sorted((int(r["T_i"]), float(r["reward"])) for r in rows if r["task"] == task)
+            if points:
+                curves.setdefault(task, []).append((f"{name} seed {config['seed']}", np.array(points)))
+    if not curves:
+        fail("no finished episodes in those runs to plot")
+    if os.path.exists(out):
+        fail(f"{out} exists; choose another --out for the plot")
+    import matplotlib                                   # optional: only --plot needs it
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4), squeeze=False)
+    for ax, (task, lines) in zip(axes[0], curves.items()):
+        for name, points in lines:
+            k = max(1, min(smooth, len(points)))
+            mean = np.convolve(points[:, 1], np.ones(k) / k, mode="valid")
+            ax.plot(points[k - 1:, 0], mean, label=name)
+        ax.set_title(f"{TASKS[task]['title']} ({task})")
+        ax.set_xlabel("agent steps of the task (T_i)")
+        ax.set_ylabel(f"episode reward, mean of {smooth}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    print(f"plot: {out}")
+
+
+# ---------------------------------------------------------------------------
+# Throughput: --benchmark
+# ---------------------------------------------------------------------------
+def benchmark(config, seconds, make_env=DoomTask):
+    """Agent steps/s of env alone, env + forward, training with 1 thread and with all; time shares."""
+    results, shares = {}, {}
+    phases = [("env", "env", config["thread_tasks"]), ("act", "act", config["thread_tasks"]),
+              ("train1", "train", config["thread_tasks"][:1]), ("train", "train", config["thread_tasks"])]
+    for name, phase, threads in phases:
+        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}), make_env, threads=threads)
+        window = {}
+
+        def on_tick():
+            now = time.time()
+            if "start" not in window and run.ready == len(threads):
+                time.sleep(1.0)                          # let every game settle before measuring
+                window.update(start=time.time(), T=run.counters["T"],
+                              timers=[dict(t) for t in run.timers])
+            elif "start" in window and now - window["start"] >= seconds:
+                window.update(end=now, T_end=run.counters["T"], timers_end=[dict(t) for t in run.timers])
+                run.stop.set()
+
+        run_workers(run, phase, on_tick)
+        if run.errors:
+            raise RuntimeError("; ".join(run.errors))
+        wall = window["end"] - window["start"]
+        results[name] = (window["T_end"] - window["T"]) / wall
+        shares[name] = {k: np.mean([e.get(k, 0) - b.get(k, 0) for b, e in zip(window["timers"], window["timers_end"])])
+                        / wall for k in ("env", "forward", "backward", "update")}
+        print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s {results[name] * FRAME_SKIP:8.0f} "
+              f"frames/s | per thread, share of wall time: " +
+              " ".join(f"{k} {v:.0%}" for k, v in shares[name].items()), flush=True)
+    cores = os.cpu_count() or 1
+    scaling = results["train"] / (results["train1"] * cores)
+    print(f"scaling: train / (train1 x {cores} cores) = {scaling:.2f}; peak memory {peak_rss_mb():.0f} MB")
+    print("benchmark: " + " ".join(f"{k}={results[k]:.0f}" for k in ("env", "act", "train1", "train"))
+          + f" steps/s scaling={scaling:.2f}", flush=True)
+    return results, scaling
+
+
+def peak_rss_mb():
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 # ---------------------------------------------------------------------------
@@ -528,35 +766,44 @@ def positive_float(text):
 def parse_args(argv):
     parser = argparse.ArgumentParser(description="Master-Slave Curriculum A3C on ViZDoom.")
     parser.error = fail   # one line and exit status 2, for every bad argument
-    parser.add_argument("--target", default="battle", help=f"master task: one of {', '.join(TASKS)}")
-    parser.add_argument("--subtasks", default="c,cn,s", help="comma-separated slave tasks; '' or none = plain A3C")
-    parser.add_argument("--threads", type=positive_int, default=N_THREADS)
-    parser.add_argument("--steps", type=positive_int, default=10_000_000, help="master's Threshold (agent steps)")
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--target", help=f"master task, one of {', '.join(TASKS)} (default battle)")
+    parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
+    parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS})")
+    parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
+                                                           f"(default {DEFAULT_STEPS})")
+    parser.add_argument("--seed", type=int, help="seed of the sampled learning rates, weights and games (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
+    parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
     parser.add_argument("--lr-perception", type=positive_float, help="fix eta^p instead of sampling it")
     parser.add_argument("--lr-heads", type=positive_float, help="fix every eta_i^d instead of sampling")
-    parser.add_argument("--eval", metavar="CHECKPOINT", help="play a trained agent instead of training")
-    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes for --eval")
-    return parser.parse_args(argv)
+    parser.add_argument("--eval", nargs="+", metavar="CHECKPOINT", help="play trained agents (Table 1)")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per agent for --eval")
+    parser.add_argument("--plot", nargs="+", metavar="RUN_DIR", help="draw learning curves (Figures 4-6)")
+    parser.add_argument("--out", help="file for --plot (PNG) or --eval (CSV, default evaluation.csv)")
+    parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS",
+                        help="measure throughput: env, act, train with 1 thread, train")
+    args = parser.parse_args(argv)
+    if sum(x is not None for x in (args.eval, args.plot, args.benchmark, args.resume)) > 1:
+        fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
+    return args
 
 
-def parse_tasks(args):
+def parse_tasks(target, subtasks_text, n_threads):
     """Target and subtasks, checked against TASKS and the thread count."""
-    if args.target not in TASKS:
-        fail(f"unknown target task {args.target!r}; choose from {', '.join(TASKS)}")
-    text = args.subtasks.strip()
+    if target not in TASKS:
+        fail(f"unknown target task {target!r}; choose from {', '.join(TASKS)}")
+    text = subtasks_text.strip()
     subtasks = [] if text.lower() in ("", "none") else [s.strip() for s in text.split(",")]
     for s in subtasks:
         if s not in TASKS:
             fail(f"unknown subtask {s!r}; choose from {', '.join(TASKS)} (or none)")
-    if args.target in subtasks:
-        fail(f"the target {args.target!r} cannot also be a subtask")
+    if target in subtasks:
+        fail(f"the target {target!r} cannot also be a subtask")
     if len(set(subtasks)) != len(subtasks):
-        fail(f"a subtask is repeated in {args.subtasks!r}")
-    if args.threads < 1 + len(subtasks):
-        fail(f"--threads {args.threads} is fewer than the {1 + len(subtasks)} tasks; give at least one per task")
-    for task in [args.target] + subtasks:
+        fail(f"a subtask is repeated in {subtasks_text!r}")
+    if n_threads < 1 + len(subtasks):
+        fail(f"--threads {n_threads} is fewer than the {1 + len(subtasks)} tasks; give at least one per task")
+    for task in [target] + subtasks:
         if not os.path.isfile(os.path.join(SCENARIOS, TASKS[task]["cfg"])):
             fail(f"scenarios/{TASKS[task]['cfg']} is missing")
         if os.path.isabs(TASKS[task]["wad"]) and not os.path.isfile(TASKS[task]["wad"]):
@@ -565,47 +812,80 @@ def parse_tasks(args):
     return subtasks
 
 
-def make_config(args, subtasks):
+def make_config(args):
     """Every setting of a run, with the initial learning rates drawn from the run's seed (3.4)."""
-    tasks = [args.target] + subtasks
-    rng = np.random.default_rng(args.seed)
+    target = args.target or "battle"
+    n_threads = args.threads or N_THREADS
+    subtasks = parse_tasks(target, "c,cn,s" if args.subtasks is None else args.subtasks, n_threads)
+    seed = 1 if args.seed is None else args.seed
+    steps = args.steps or DEFAULT_STEPS
+    tasks = [target] + subtasks
+    rng = np.random.default_rng(seed)
     lr_p = args.lr_perception or log_uniform(rng)
     lr_heads = {t: args.lr_heads or log_uniform(rng) for t in tasks}
-    threads = assign_threads(args.target, subtasks, args.threads)
+    threads = assign_threads(target, subtasks, n_threads)
     run_dir = args.run_dir or os.path.join(
-        "runs", f"{args.target}+{'+'.join(subtasks) or 'none'}-{time.strftime('%Y%m%d-%H%M%S')}")
-    return dict(target=args.target, subtasks=subtasks, tasks=tasks, threads=args.threads, seed=args.seed,
-                steps=args.steps, thresholds=thresholds(args.target, threads, args.steps),
-                thread_tasks=threads, lr_perception=lr_p, lr_heads=lr_heads, run_dir=run_dir, resumes=0,
+        "runs", f"{target}+{'+'.join(subtasks) or 'none'}-{time.strftime('%Y%m%d-%H%M%S')}")
+    return dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
+                thresholds=thresholds(target, threads, steps), thread_tasks=threads,
+                lr_perception=lr_p, lr_heads=lr_heads, run_dir=run_dir, resumes=0,
                 gamma=GAMMA, rmsprop_alpha=RMS_ALPHA, rmsprop_eps=RMS_EPS, beta=BETA, t_max=T_MAX,
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
                 reward_scale={t: TASKS[t]["reward_scale"] for t in tasks})
 
 
+def resume_config(args):
+    """The checkpointed run's config, checked against any task options given, and its checkpoint."""
+    state = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
+    config = dict(state["config"])
+    if args.target is not None and args.target != config["target"] or args.subtasks is not None and \
+            parse_tasks(args.target or config["target"], args.subtasks, config["threads"]) != config["subtasks"]:
+        fail(f"{args.resume} trains {'+'.join(config['tasks'])}; --resume continues it with the same tasks")
+    for option in ("threads", "seed", "lr_perception", "lr_heads", "run_dir"):
+        if getattr(args, option) is not None:
+            fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
+    if args.steps is not None:                               # --steps may extend a finished run
+        config["steps"] = args.steps
+        config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
+    config["resumes"] = config.get("resumes", 0) + 1
+    config["run_dir"] = args.resume
+    return config, state
+
+
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if args.eval:
-        state = load_checkpoint(args.eval)
-        results = evaluate(state, args.episodes, args.seed)
-        task = state["config"]["target"]
-        print(f"{TASKS[task]['title']} ({args.episodes} episodes, {args.eval}):")
-        for key in ["reward"] + list(TASKS[task]["measures"]):
-            values = np.array([r[key] for r in results], dtype=float)
-            label = {"kills": "Frag", "items": "Items"}.get(key, key)
-            print(f"  {label}: {values.mean():.2f} +- {values.std():.2f}")
+        evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
+                         args.out or "evaluation.csv")
         return 0
-    subtasks = parse_tasks(args)
-    config = make_config(args, subtasks)
-    if os.path.exists(config["run_dir"]):
-        fail(f"run folder {config['run_dir']} exists; choose another --run-dir")
-    os.makedirs(config["run_dir"])
+    if args.plot:
+        if not args.out:
+            fail("--plot needs --out FILE.png")
+        plot_runs(args.plot, args.out)
+        return 0
+    if args.resume:
+        config, state = resume_config(args)
+    else:
+        config, state = make_config(args), None
+    if args.benchmark:
+        benchmark(config, args.benchmark)
+        return 0
+    if state is None:
+        if os.path.exists(config["run_dir"]):
+            fail(f"run folder {config['run_dir']} exists; choose another --run-dir, or --resume it")
+        os.makedirs(config["run_dir"])
     with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
           f"eta^p={config['lr_perception']:.2e}  "
-          + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items()), flush=True)
-    train(config)
-    return 0
+          + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
+          + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
+    try:
+        _, run = train(config, resume_state=state)
+    except RuntimeError as error:
+        print(f"msc_a3c.py: run stopped: {error}", file=sys.stderr, flush=True)
+        return 1
+    return 130 if run.signal == signal.SIGINT else (143 if run.signal == signal.SIGTERM else 0)
 
 
 if __name__ == "__main__":
