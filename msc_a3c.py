@@ -17,6 +17,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per worker 
 import argparse
 import collections
 import csv
+import glob
 import json
 import math
 import signal
@@ -298,6 +299,21 @@ def start_game(run, task, seed):
             time.sleep(0.5)
 
 
+def kill_engines():
+    """Kill this process's child processes (the vizdoom engines), which outlive a parent that exits at once."""
+    for children in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
+        try:
+            with open(children) as f:
+                pids = [int(p) for p in f.read().split()]
+        except OSError:
+            continue
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
 def close_quietly(env):
     try:
         env.close()
@@ -547,6 +563,7 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
 
     def on_signal(signum, _frame):
         if run.signal is not None:          # a second Ctrl-C: leave now; the last checkpoint is intact
+            kill_engines()
             os._exit(128 + signum)
         run.signal = signum
         run.stop.set()

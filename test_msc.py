@@ -1,0 +1,533 @@
+"""Tests for msc_a3c.py and the Battle map: hand-computed numbers, a learning test on a tiny
+environment, real ViZDoom runs, and the faults a long run must survive.
+
+    python -m pytest -q test_msc.py
+"""
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+import vizdoom
+
+import msc_a3c as msc
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "scenarios"))
+import make_battle  # noqa: E402
+
+
+# ---------------------------------------------------------------------------
+# A tiny environment (no ViZDoom): a bar in one of n columns; the action naming it earns 1
+# ---------------------------------------------------------------------------
+class CueEnv:
+    """Each step shows a bright bar in one of the task's n action columns; choosing it earns 1 (after scaling)."""
+    LENGTH = 8
+
+    def __init__(self, task, seed):
+        self.task, self.n = task, msc.TASKS[task]["n_actions"]
+        self.rng = np.random.default_rng(seed)
+        self.win = 1.0 / msc.TASKS[task]["reward_scale"]   # the trainer scales it back to 1
+
+    def _frame(self):
+        self.cue = int(self.rng.integers(self.n))
+        frame = np.zeros((msc.HEIGHT, msc.WIDTH), np.uint8)
+        width = msc.WIDTH // self.n
+        frame[:, self.cue * width:(self.cue + 1) * width] = 255
+        return frame
+
+    def reset(self):
+        self.t, self.hits = 0, 0
+        return self._frame()
+
+    def step(self, action):
+        reward = self.win if action == self.cue else 0.0
+        self.hits += action == self.cue
+        self.t += 1
+        done = self.t >= self.LENGTH
+        return reward, done, None if done else self._frame()
+
+    def measures(self):
+        return {m: float(self.hits) for m in msc.TASKS[self.task]["measures"]}
+
+    def close(self):
+        pass
+
+
+def tiny_config(tmp_path, *extra, name="run"):
+    args = msc.parse_args(["--target", "c", "--subtasks", "s", "--threads", "4", "--steps", "200",
+                           "--run-dir", str(tmp_path / name), "--lr-perception", "5e-3", "--lr-heads", "5e-3",
+                           *extra])
+    config = msc.make_config(args)
+    os.makedirs(config["run_dir"])
+    with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
+        json.dump(config, f)
+    return config
+
+
+def cli(*args, timeout=240):
+    return subprocess.run([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=HERE)
+
+
+# ---------------------------------------------------------------------------
+# 3.1: eq. (1) and the loss of eq. (2)-(4)
+# ---------------------------------------------------------------------------
+def test_n_step_returns_bootstrapped_and_terminal():
+    # R_2 = 2 + 0.5 * 10 = 7, R_1 = 0 + 0.5 * 7 = 3.5, R_0 = 1 + 0.5 * 3.5 = 2.75
+    assert msc.n_step_returns([1.0, 0.0, 2.0], 10.0, gamma=0.5).tolist() == [2.75, 3.5, 7.0]
+    # terminal: bootstrap 0; gamma 0.99 -> R_1 = -1, R_0 = 1 - 0.99
+    assert np.allclose(msc.n_step_returns([1.0, -1.0], 0.0, gamma=0.99), [0.01, -1.0])
+
+
+def test_a3c_loss_gradient_matches_hand_computation():
+    # One step, two actions, logits (0, ln 3): pi = (1/4, 3/4); action 1; R = 2, V = 1.5.
+    logits = torch.tensor([[0.0, math.log(3.0)]], requires_grad=True)
+    value = torch.tensor([1.5], requires_grad=True)
+    loss = msc.a3c_loss(logits, value, torch.tensor([1]), torch.tensor([2.0]), beta=0.01)
+    loss.backward()
+    p = [0.25, 0.75]
+    H = -(p[0] * math.log(p[0]) + p[1] * math.log(p[1]))
+    advantage = 2.0 - 1.5
+    # d(-log pi_1 * A)/dz_j = (pi_j - [j == 1]) A ; dH/dz_j = -pi_j (log pi_j + H)
+    expected = [(p[j] - (j == 1)) * advantage + 0.01 * p[j] * (math.log(p[j]) + H) for j in range(2)]
+    assert np.allclose(logits.grad.numpy()[0], expected, atol=1e-6)
+    assert np.allclose(expected, [0.12294, -0.12294], atol=1e-5)
+    assert value.grad.item() == pytest.approx(1.5 - 2.0)        # eq. (4): d 0.5 (R - V)^2 / dV = V - R
+
+
+def test_a3c_loss_sums_over_the_rollout():
+    logits = torch.zeros(3, 2, requires_grad=True)
+    values = torch.zeros(3, requires_grad=True)
+    msc.a3c_loss(logits, values, torch.tensor([0, 0, 1]), torch.tensor([1.0, 2.0, 3.0]), beta=0.0).backward()
+    assert values.grad.tolist() == [-1.0, -2.0, -3.0]
+    assert np.allclose(logits.grad.numpy(), [[-0.5, 0.5], [-1.0, 1.0], [1.5, -1.5]])
+
+
+# ---------------------------------------------------------------------------
+# 3.4: shared RMSProp (eq. 5-6), annealing, LogUniform, thread split
+# ---------------------------------------------------------------------------
+def test_shared_rmsprop_two_steps_by_hand():
+    theta = torch.tensor([1.0])
+    opt = msc.SharedRMSProp([theta], alpha=0.99, eps=0.1)
+    opt.step([torch.tensor([2.0])], lr=0.01)
+    g1 = 0.01 * 4.0                                              # eq. (5) from g = 0
+    t1 = 1.0 - 0.01 * 2.0 / math.sqrt(g1 + 0.1)                  # eq. (6), eps inside the root
+    assert opt.g[0].item() == pytest.approx(g1)
+    assert theta.item() == pytest.approx(t1)
+    opt.step([torch.tensor([-1.0])], lr=0.01)
+    g2 = 0.99 * g1 + 0.01 * 1.0
+    assert opt.g[0].item() == pytest.approx(g2)
+    assert theta.item() == pytest.approx(t1 + 0.01 / math.sqrt(g2 + 0.1))
+    assert theta.item() == pytest.approx(0.972402, abs=1e-6)
+
+
+def test_anneal_linear_to_final():
+    assert msc.anneal(1e-2, 0, 100) == pytest.approx(1e-2)
+    assert msc.anneal(1e-2, 50, 100) == pytest.approx(0.00505)
+    assert msc.anneal(1e-2, 100, 100) == pytest.approx(1e-4)
+    assert msc.anneal(1e-2, 250, 100) == pytest.approx(1e-4)
+    assert msc.anneal(3e-4, 30, 60, final=1e-4) == pytest.approx(2e-4)
+
+
+def test_log_uniform_rates():
+    rng = np.random.default_rng(0)
+    draws = np.array([msc.log_uniform(rng) for _ in range(4000)])
+    assert draws.min() >= 1e-4 and draws.max() <= 1e-2
+    logs = np.log10(draws)                                       # uniform on [-4, -2]: mean -3, sd 2/sqrt(12)
+    assert abs(logs.mean() + 3) < 0.03 and abs(logs.std() - 2 / math.sqrt(12)) < 0.03
+
+
+def test_assign_threads_and_thresholds():
+    threads = msc.assign_threads("battle", ["c", "cn", "s"], 16)
+    assert len(threads) == 16
+    assert [threads.count(t) for t in ("battle", "c", "cn", "s")] == [8, 3, 3, 2]
+    assert msc.assign_threads("cn", [], 4) == ["cn"] * 4
+    assert sorted(msc.assign_threads("cn", ["c"], 3)) == ["c", "cn", "cn"]
+    assert [msc.assign_threads("battle", ["c", "cn", "s"], 4).count(t) for t in ("battle", "c", "cn", "s")] == [1, 1, 1, 1]
+    assert msc.thresholds("battle", threads, 1000) == {"battle": 1000, "c": 375, "cn": 375, "s": 250}
+
+
+def test_rollout_recompute_equals_acting_steps():
+    torch.manual_seed(0)
+    net = msc.MasterSlaveNet({"s": 6})
+    frames = torch.randint(0, 256, (7, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
+    state = (torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE))
+    hs, hc = [], state
+    with torch.no_grad():
+        for t in range(7):
+            hc = net.perceive(frames[t:t + 1], hc)
+            hs.append(hc[0])
+        batch = net.perceive_rollout(frames, state)
+    assert torch.allclose(torch.cat(hs), batch, atol=1e-5)
+
+
+def test_flat_groups_are_the_parameters():
+    net = msc.MasterSlaveNet({"c": 3, "s": 6})
+    groups = msc.parameter_groups(net)
+    assert set(groups) == {"perception", "c", "s"}
+    assert groups["c"].numel() == 257 * 4 and groups["s"].numel() == 257 * 7
+    groups["perception"].zero_()
+    assert all(float(p.detach().abs().sum()) == 0 for p in net.perception())
+
+
+# ---------------------------------------------------------------------------
+# Learning: a short multi-thread run beats the random policy on the tiny environment
+# ---------------------------------------------------------------------------
+def test_master_slave_run_learns_the_cue_task(tmp_path):
+    config = tiny_config(tmp_path, "--steps", "6000")
+    counters, _ = msc.train(config, make_env=CueEnv, quiet=True)
+    assert counters["c"] > 6000 and counters["s"] > 6000
+    assert counters["T"] == counters["c"] + counters["s"]
+    state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
+    rewards = [r["reward"] * 0.01 for r in msc.evaluate(state, 50, seed=123, make_env=CueEnv)]
+    random_policy = CueEnv.LENGTH / 3
+    assert np.mean(rewards) > 2 * random_policy, np.mean(rewards)
+
+
+# ---------------------------------------------------------------------------
+# Command line: bad input exits 2 with one line, before any work
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, words", [
+    (["--target", "duel"], "unknown target task 'duel'"),
+    (["--subtasks", "c,x"], "unknown subtask 'x'"),
+    (["--target", "c", "--subtasks", "c,s"], "cannot also be a subtask"),
+    (["--subtasks", "c,c"], "repeated"),
+    (["--threads", "3"], "fewer than the 4 tasks"),
+    (["--steps", "0"], "positive integer"),
+    (["--steps", "ten"], "positive integer"),
+    (["--lr-heads", "-1"], "positive number"),
+    (["--eval", "no/such/checkpoint.pt"], "checkpoint not found"),
+    (["--resume", "no/such/run"], "checkpoint not found"),
+    (["--plot", "no/such/run", "--out", "x.png"], "not found"),
+    (["--eval", "a.pt", "--benchmark", "3"], "separate commands"),
+])
+def test_bad_input_exits_2_with_one_line(argv, words, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        msc.main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err, err
+
+
+def test_bad_input_real_process_and_existing_run_dir_untouched(tmp_path):
+    run_dir = tmp_path / "mine"
+    run_dir.mkdir()
+    (run_dir / "notes.txt").write_text("keep me")
+    result = cli("--target", "cn", "--subtasks", "c", "--run-dir", str(run_dir))
+    assert result.returncode == 2
+    assert result.stderr.strip().startswith("msc_a3c.py: error: run folder") and len(result.stderr.splitlines()) == 1
+    assert os.listdir(run_dir) == ["notes.txt"] and (run_dir / "notes.txt").read_text() == "keep me"
+    result = cli("--target", "cn", "--subtasks", "battle,s", "--threads", "2")
+    assert result.returncode == 2 and "fewer than the 3 tasks" in result.stderr
+
+
+def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
+    config = tiny_config(tmp_path)
+    msc.train(config, make_env=CueEnv, quiet=True)
+    path = os.path.join(config["run_dir"], "checkpoint.pt")
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[: len(data) // 2])
+    for argv in (["--eval", path], ["--resume", config["run_dir"]]):
+        with pytest.raises(SystemExit) as exit_:
+            msc.main(argv)
+        assert exit_.value.code == 2 and "not a readable msc_a3c checkpoint" in capsys.readouterr().err
+    assert open(path, "rb").read() == data[: len(data) // 2]     # left as it was
+
+
+def test_resume_refuses_other_tasks(tmp_path, capsys):
+    config = tiny_config(tmp_path)
+    msc.train(config, make_env=CueEnv, quiet=True)
+    with pytest.raises(SystemExit) as exit_:
+        msc.main(["--resume", config["run_dir"], "--target", "cn"])
+    assert exit_.value.code == 2 and "trains c+s" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# Faults: non-finite loss, resume
+# ---------------------------------------------------------------------------
+def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
+    config = tiny_config(tmp_path, "--steps", "100000")
+    start = msc.build_shared(config["tasks"], config["seed"])[0]
+    real_loss = msc.a3c_loss
+    monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
+    with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
+        msc.train(config, make_env=CueEnv, quiet=True)
+    state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
+    for name, flat in start.items():                              # nothing was applied
+        assert torch.equal(state["params"][name], flat)
+    assert state["counters"]["T"] > 0
+
+
+def test_resume_continues_model_counters_and_log(tmp_path):
+    config = tiny_config(tmp_path, "--steps", "400")
+    first, _ = msc.train(config, make_env=CueEnv, quiet=True)
+    path = os.path.join(config["run_dir"], "checkpoint.pt")
+    saved = msc.load_checkpoint(path)
+    rows_before = len(open(os.path.join(config["run_dir"], "episodes.csv")).readlines())
+    args = msc.parse_args(["--resume", config["run_dir"], "--steps", "800"])
+    resumed, state = msc.resume_config(args)
+    assert resumed["resumes"] == 1 and resumed["lr_heads"] == config["lr_heads"]
+    run = msc.new_run(resumed, CueEnv, state)
+    for name in run.shared:                                       # model and RMSProp statistics restored
+        assert torch.equal(run.shared[name], saved["params"][name])
+        assert torch.equal(run.optimizers[name].g[0], saved["rmsprop_g"][name])
+    assert run.counters == saved["counters"] == first
+    second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state, quiet=True)
+    assert second["c"] > 800 and second["s"] > 800 and second["T"] > first["T"]
+    with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
+        lines = f.readlines()
+    assert lines[0].startswith("wall_time,task") and sum(l.startswith("wall_time") for l in lines) == 1
+    assert len(lines) > rows_before
+    # the schedule is a function of the counters: the resumed rate equals the uninterrupted one
+    assert msc.anneal(resumed["lr_heads"]["c"], first["c"], resumed["thresholds"]["c"]) == pytest.approx(
+        5e-3 + (1e-4 - 5e-3) * first["c"] / 800)
+
+
+# ---------------------------------------------------------------------------
+# Evaluation and plots (issue: Table 1, Figures 4-6)
+# ---------------------------------------------------------------------------
+def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
+    config = tiny_config(tmp_path, "--steps", "300")
+    msc.train(config, make_env=CueEnv, quiet=True)
+    monkeypatch.setattr(msc, "DoomTask", CueEnv)
+    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv,))
+    ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
+    out = tmp_path / "table.csv"
+    assert msc.main(["--eval", ckpt, ckpt, "--episodes", "4", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Collect Medkits: 4 episodes" in printed and printed.count("c+s") == 2
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 2 and rows[0]["episodes"] == "4" and rows[0]["subtasks"] == "s"
+    # each CueEnv episode pays 100 per right choice over 8 steps: a mean in [0, 800]
+    assert 0 <= float(rows[0]["reward_mean"]) <= 800 and float(rows[0]["reward_mean"]) % 25 == 0
+    assert float(rows[0]["health_mean"]) * 100 == pytest.approx(float(rows[0]["reward_mean"]))
+    with pytest.raises(SystemExit):                                # never overwrites a table
+        msc.main(["--eval", ckpt, "--out", str(out)])
+    png = tmp_path / "curves.png"
+    assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+# ---------------------------------------------------------------------------
+# Real ViZDoom: every task trains a few hundred steps and leaves its files
+# ---------------------------------------------------------------------------
+def test_real_vizdoom_run_of_every_task(tmp_path):
+    run_dir = tmp_path / "all"
+    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "700",
+                 "--run-dir", str(run_dir), "--seed", "3")
+    assert result.returncode == 0, result.stderr
+    assert "checkpoint:" in result.stdout
+    config = json.load(open(run_dir / "config.json"))
+    assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
+    assert all(1e-4 <= lr <= 1e-2 for lr in [config["lr_perception"], *config["lr_heads"].values()])
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert all(state["counters"][t] > 700 for t in config["tasks"])
+    rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    assert {r["task"] for r in rows} == {"battle", "c", "cn", "s"}, [r["task"] for r in rows]
+    for r in rows:
+        if r["task"] == "battle":
+            assert r["kills"] != "" and r["items"] != "" and r["health"] != ""
+        if r["task"] == "s":
+            assert r["kills"] in ("0.0", "1.0") and int(r["length"]) <= 2100 // msc.FRAME_SKIP
+
+
+def test_benchmark_prints_a_parseable_line():
+    result = cli("--benchmark", "2", "--target", "s", "--subtasks", "c", "--threads", "2")
+    assert result.returncode == 0, result.stderr
+    last = result.stdout.strip().splitlines()[-1]
+    assert last.startswith("benchmark: env=") and "steps/s scaling=" in last
+    numbers = dict(kv.split("=") for kv in last.replace(" steps/s", "").split()[1:])
+    assert all(float(numbers[k]) > 0 for k in ("env", "act", "train1", "train"))
+    assert float(numbers["env"]) > float(numbers["train"])
+
+
+# ---------------------------------------------------------------------------
+# Faults with real processes: Ctrl-C, SIGTERM, a killed engine
+# ---------------------------------------------------------------------------
+def engine_pids(pid):
+    """The vizdoom engine processes whose parent is pid."""
+    out = subprocess.run(["ps", "-o", "pid=,comm=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines() if "vizdoom" in line]
+
+
+def surviving(pids, wait=3.0):
+    """Those of pids still running (zombies count as gone) after up to `wait` seconds."""
+    def running(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+    deadline = time.time() + wait
+    while any(running(p) for p in pids) and time.time() < deadline:
+        time.sleep(0.1)
+    return [p for p in pids if running(p)]
+
+
+def start_training(run_dir, threads="2", steps="1000000"):
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), "--target", "s", "--subtasks", "c",
+                             "--threads", threads, "--steps", steps, "--run-dir", str(run_dir)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=HERE)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (run_dir / "episodes.csv").exists():
+        time.sleep(0.2)
+    while time.time() < deadline and len(engine_pids(proc.pid)) < int(threads):
+        time.sleep(0.2)
+    time.sleep(2)
+    return proc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig):
+    run_dir = tmp_path / "sig"
+    proc = start_training(run_dir)
+    engines = engine_pids(proc.pid)
+    assert len(engines) == 2
+    sent = time.time()
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=30)
+    assert time.time() - sent < 10
+    assert proc.returncode == 128 + sig
+    assert f"checkpoint: {run_dir / 'checkpoint.pt'}" in out
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["T"] > 0
+    assert not surviving(engines), "an engine outlived the trainer"
+
+
+def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path):
+    run_dir = tmp_path / "twice"
+    proc = start_training(run_dir, threads="3")
+    time.sleep(1)
+    engines = engine_pids(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=30)
+    assert proc.returncode in (130, 128 + signal.SIGINT)
+    assert not surviving(engines), "an engine outlived the trainer"
+    if (run_dir / "checkpoint.pt").exists():                      # whatever is there is a whole checkpoint
+        torch.load(run_dir / "checkpoint.pt", weights_only=True)
+
+
+def test_killed_engine_is_restarted_and_the_run_goes_on(tmp_path):
+    run_dir = tmp_path / "crash"
+    proc = start_training(run_dir, steps="6000")
+    victim = engine_pids(proc.pid)[0]
+    os.kill(victim, signal.SIGKILL)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    assert "game failed" in err and "restarting it" in err
+    assert "restarts=1" in out.splitlines()[-2]
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
+
+
+# ---------------------------------------------------------------------------
+# The Battle map
+# ---------------------------------------------------------------------------
+def battle_game(labels=False):
+    game = vizdoom.DoomGame()
+    game.load_config(os.path.join(HERE, "scenarios", "battle.cfg"))
+    game.set_doom_scenario_path(os.path.join(HERE, "scenarios", "battle.wad"))
+    game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
+    game.set_window_visible(False)
+    game.set_labels_buffer_enabled(labels)
+    game.set_objects_info_enabled(True)
+    game.set_seed(7)
+    game.init()
+    return game
+
+
+def test_battle_wad_regenerates_byte_for_byte():
+    data, picture = make_battle.build()
+    assert data == open(os.path.join(HERE, "scenarios", "battle.wad"), "rb").read()
+    assert picture == open(os.path.join(HERE, "scenarios", "battle.svg")).read()
+    assert make_battle.build(seed=5)[0] != data
+
+
+def test_battle_maze_size_and_connectivity():
+    open_, starts, imps, spots = make_battle.layout()
+    total = make_battle.grid_lines()[-1]
+    assert 1700 <= total <= 1900
+    size = len(open_)
+    seen, todo = {(1, 1)}, [(1, 1)]                                 # flood fill over open blocks
+    while todo:
+        r, c = todo.pop()
+        for nb in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+            if 0 <= nb[0] < size and 0 <= nb[1] < size and open_[nb[0]][nb[1]] and nb not in seen:
+                seen.add(nb)
+                todo.append(nb)
+    assert len(seen) == sum(map(sum, open_))                          # every cell reachable
+    dead_ends = sum(1 for y in range(make_battle.CELLS) for x in range(make_battle.CELLS)
+                    if sum(open_[2 * y + 1 + dy][2 * x + 1 + dx] for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))) == 1)
+    assert dead_ends >= 3
+    assert len({(x, y) for x, y, _ in starts}) == make_battle.N_MAPS
+
+
+def test_battle_random_starts_damage_and_items():
+    env = msc.DoomTask("battle", seed=11)
+    game = env.game
+    positions = set()
+    for _ in range(6):
+        env.reset()
+        positions.add((game.get_game_variable(vizdoom.GameVariable.POSITION_X),
+                       game.get_game_variable(vizdoom.GameVariable.POSITION_Y)))
+    assert len(positions) >= 3
+    env.close()
+    game = battle_game()
+    rng = np.random.default_rng(0)
+    buttons = np.eye(6, dtype=int).tolist()
+    game.new_episode()
+    damage, seen_items = 0.0, 0
+    for _ in range(1500):                                             # 1500 random steps = 6000 tics
+        if game.is_episode_finished():
+            damage += 100
+            game.new_episode()
+        game.make_action(buttons[rng.integers(6)], msc.FRAME_SKIP)
+        state = game.get_state()
+        if state is not None:
+            seen_items = max(seen_items, sum(o.name in ("BattleMedikit", "BattleClip") for o in state.objects))
+    damage += game.get_game_variable(vizdoom.GameVariable.DAMAGE_TAKEN)
+    game.close()
+    assert damage > 20 and seen_items >= 5
+
+
+def test_battle_scripted_aim_kills_more_than_the_starting_imps_and_timeout():
+    game = battle_game(labels=True)
+    buttons = np.eye(6, dtype=int).tolist()
+    game.new_episode()
+    game.send_game_command("god")                                    # nothing ends this episode but the timeout
+    steps = 0
+    while not game.is_episode_finished():
+        state = game.get_state()
+        action = 1                                                    # turn left until an Imp is in view
+        imps = [l for l in state.labels if l.object_name == "BattleImp"]
+        if imps:
+            centre = min((l.x + l.width / 2 for l in imps), key=lambda x: abs(x - 80))
+            action = 5 if abs(centre - 80) < 8 else (1 if centre < 80 else 2)
+        game.make_action(buttons[action], msc.FRAME_SKIP)
+        steps += 1
+    kills = game.get_game_variable(vizdoom.GameVariable.KILLCOUNT)
+    game.close()
+    assert steps == 10500 // msc.FRAME_SKIP
+    assert kills > make_battle.N_IMPS, kills
+
+
+def test_task_cfgs_match_the_task_table():
+    for task, spec in msc.TASKS.items():
+        text = open(os.path.join(HERE, "scenarios", spec["cfg"])).read()
+        buttons = text.split("available_buttons")[1].split("{")[1].split("}")[0].split()
+        assert len(buttons) == spec["n_actions"], task
+        assert buttons[:3] == ["MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"]
+        timeout = int(text.split("episode_timeout =")[1].split()[0])
+        assert timeout == (2100 if task == "s" else 10500)
+    assert msc.TASKS["s"]["n_actions"] == 6 and msc.TASKS["c"]["n_actions"] == 3
