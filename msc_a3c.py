@@ -346,6 +346,7 @@ def worker(run, thread_id, task, phase="train"):
     rewards = np.zeros(T_MAX, dtype=np.float32)
     timer = run.timers[thread_id]
     clock = time.perf_counter
+    compute = run.compute[thread_id % len(run.compute)]   # torch work waits for this thread's core slot
 
     def new_episode():
         first = env.reset()
@@ -366,7 +367,7 @@ def worker(run, thread_id, task, phase="train"):
                     if phase == "env":
                         action = int(torch.randint(n_actions, (1,), generator=generator))
                     else:
-                        with run.compute, torch.no_grad():
+                        with compute, torch.no_grad():
                             state = local.perceive(torch.from_numpy(frames[n:n + 1]), state)
                             logits, _ = local.decide(state[0], task)
                             action = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
@@ -396,18 +397,15 @@ def worker(run, thread_id, task, phase="train"):
             episode_length += n
             if phase == "train":
                 t0 = clock()
-                with run.compute:
-                    if done:
-                        bootstrap = 0.0                               # R = 0 for terminal s_t
-                    else:                                             # R = V(s_t; theta^p', theta_i^d')
-                        with torch.no_grad():
-                            h, _ = local.perceive(torch.from_numpy(frames[n:n + 1]), state)
-                            bootstrap = local.decide(h, task)[1].item()
+                with compute:
+                    # Recompute the rollout with gradients: the CNN on all frames at once, the LSTM
+                    # unrolled from the state saved at t_start. Same theta' throughout, so the same
+                    # gradient as keeping the acting graph. A non-terminal s_t rides along for R.
+                    m = n if done else n + 1
+                    logits, values = local.decide(local.perceive_rollout(torch.from_numpy(frames[:m]), start_state), task)
+                    bootstrap = 0.0 if done else values[n].item()     # R = 0 for terminal s_t, else V(s_t)
                     returns = torch.from_numpy(n_step_returns(rewards[:n], bootstrap))
-                    # Recompute the rollout with gradients: the CNN on all n frames at once, the LSTM
-                    # unrolled from the state saved at t_start. Same theta' throughout, so same gradient.
-                    h = local.perceive_rollout(torch.from_numpy(frames[:n]), start_state)
-                    logits, values = local.decide(h, task)
+                    logits, values = logits[:n], values[:n]
                     loss = a3c_loss(logits, values, torch.from_numpy(actions[:n]), returns)
                     grads = torch.autograd.grad(loss, local_params)
                     flat = torch.cat([g.reshape(-1) for g in grads])
@@ -518,7 +516,7 @@ def new_run(config, make_env, resume_state=None, threads=None):
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
-        compute=threading.BoundedSemaphore(os.cpu_count() or 1),   # no more compute threads than cores
+        compute=[threading.Lock() for _ in range((os.cpu_count() or 1) + 1)],   # slots: cores + 1
         rng_states=rng_states, generators={},
         timers=[collections.defaultdict(float) for _ in threads], ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
