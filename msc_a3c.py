@@ -20,6 +20,7 @@ import csv
 import glob
 import json
 import math
+import resource
 import signal
 import sys
 import threading
@@ -488,7 +489,8 @@ def status_line(run, started, last):
     with run.lock:
         counters = dict(run.counters)
     rate = (counters["T"] - last[1]) / max(now - last[0], 1e-9)
-    parts = [f"[{now - started:7.0f}s] T={counters['T']} {rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s"]
+    parts = [f"[{now - started:7.0f}s] T={counters['T']} {rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s "
+             f"rss={resident_mb():.0f}MB"]
     for task in run.config["tasks"]:
         recent = run.recent[task]
         mean = f"{np.mean(recent):.2f}" if recent else "-"
@@ -751,8 +753,13 @@ def benchmark(config, seconds, make_env=DoomTask):
 
 
 def peak_rss_mb():
-    import resource
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def resident_mb():
+    """This process's resident memory now (Linux), for the status line."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
 # ---------------------------------------------------------------------------
