@@ -29,9 +29,9 @@ import types
 
 import numpy as np
 import torch
-import vizdoom
 import torch.nn as nn
 import torch.nn.functional as F
+import vizdoom
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIOS = os.path.join(HERE, "scenarios")
@@ -350,10 +350,20 @@ def worker(run, thread_id, task, phase="train"):
     compute = run.compute[thread_id % len(run.compute)]   # torch work waits for this thread's core slot
 
     def new_episode():
-        first = env.reset()
-        frames[0] = first                      # a new episode's stack repeats its first frame
+        frames[0] = env.reset()                # a new episode's stack repeats its first frame
         zero = torch.zeros(1, LSTM_SIZE)
         return (zero, zero.clone()), 0.0, 0
+
+    def restart(error):
+        """The game died: close it, start a new one, and begin a fresh episode (the rollout is dropped)."""
+        nonlocal env
+        close_quietly(env)
+        with run.lock:
+            run.restarts[task] += 1
+        print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+              file=sys.stderr, flush=True)
+        env = start_game(run, task, seed + 7919 * run.restarts[task])
+        return new_episode()
 
     state, episode_reward, episode_length = new_episode()
     bad_in_a_row = 0
@@ -363,7 +373,7 @@ def worker(run, thread_id, task, phase="train"):
             local_flat[task].copy_(shared[task])                      # and theta_i^d' = theta_i^d
             start_state, done, n = state, False, 0
             try:
-                while not done and n < T_MAX:                         # "until terminal s_t or t - t_start == t_max"
+                while not done and n < T_MAX and not run.stop.is_set():   # "until terminal s_t or t - t_start == t_max"
                     t0 = clock()
                     if phase == "env":
                         action = int(torch.randint(n_actions, (1,), generator=generator))
@@ -382,15 +392,11 @@ def worker(run, thread_id, task, phase="train"):
                     if not done:
                         frames[n, :-1] = frames[n - 1, 1:]
                         frames[n, -1] = frame
-            except ENGINE_ERRORS as error:                            # the game died: restart it, drop the rollout
-                close_quietly(env)
-                with run.lock:
-                    run.restarts[task] += 1
-                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
-                      file=sys.stderr, flush=True)
-                env = start_game(run, task, seed + 7919 * run.restarts[task])
-                state, episode_reward, episode_length = new_episode()
+            except ENGINE_ERRORS as error:
+                state, episode_reward, episode_length = restart(error)
                 continue
+            if n == 0:                                                # stopped before the first step
+                break
             with run.lock:
                 run.counters["T"] += n                                # Algorithm 1: T <- T + 1 per step
                 run.counters[task] += n                               # and T_i <- T_i + 1
@@ -430,8 +436,11 @@ def worker(run, thread_id, task, phase="train"):
                 timer["backward"] += t1 - t0
                 timer["update"] += clock() - t1
             if done:
-                run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
-                state, episode_reward, episode_length = new_episode()
+                try:
+                    run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
+                    state, episode_reward, episode_length = new_episode()
+                except ENGINE_ERRORS as error:
+                    state, episode_reward, episode_length = restart(error)
             else:
                 frames[0] = frames[n]
     except BaseException as error:                                    # noqa: BLE001 - reported by main
