@@ -17,6 +17,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per worker 
 import argparse
 import collections
 import csv
+import ctypes
 import glob
 import json
 import math
@@ -60,6 +61,7 @@ REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
+MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items"]
 
@@ -534,8 +536,17 @@ def new_run(config, make_env, resume_state=None, threads=None):
         bad_updates=collections.Counter(), restarts=collections.Counter(), log_episode=lambda *a: None)
 
 
+def limit_malloc_arenas(n=MALLOC_ARENAS):
+    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
+    try:
+        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
+    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
+        pass
+
+
 def run_workers(run, phase="train", on_tick=None):
     """Start one worker per thread, call on_tick about every 0.25 s, and return when all have stopped."""
+    limit_malloc_arenas()
     workers = [threading.Thread(target=worker, args=(run, i, task, phase), daemon=True, name=f"worker-{i}-{task}")
                for i, task in enumerate(run.threads)]
     for w in workers:
