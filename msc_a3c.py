@@ -468,7 +468,7 @@ def save_checkpoint(run):
     """Model, RMSProp statistics, counters and RNG states, written to a temporary file and renamed."""
     with run.lock:
         counters = dict(run.counters)
-    state = {"config": run.config, "counters": counters,
+    state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
              "params": {k: v.clone() for k, v in run.shared.items()},
              "rmsprop_g": {k: o.g[0].clone() for k, o in run.optimizers.items()},
              "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
@@ -533,7 +533,8 @@ def new_run(config, make_env, resume_state=None, threads=None):
         rng_states=rng_states, generators={},
         timers=[collections.defaultdict(float) for _ in threads], ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
-        bad_updates=collections.Counter(), restarts=collections.Counter(), log_episode=lambda *a: None)
+        bad_updates=collections.Counter(), restarts=collections.Counter(), log_episode=lambda *a: None,
+        started=time.time())
 
 
 def limit_malloc_arenas(n=MALLOC_ARENAS):
@@ -572,10 +573,11 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
     if new_file:
         writer.writeheader()
     started = time.time()
+    run.started = started - (resume_state or {}).get("elapsed", 0.0)   # wall time counts across resumes
 
     def log_episode(task, thread_id, reward, length, measures):
         with run.lock:
-            writer.writerow(dict(wall_time=f"{time.time() - started:.1f}", task=task, thread=thread_id,
+            writer.writerow(dict(wall_time=f"{time.time() - run.started:.1f}", task=task, thread=thread_id,
                                  T=run.counters["T"], T_i=run.counters[task], reward=f"{reward:.4g}",
                                  length=length, **measures))
             csv_file.flush()

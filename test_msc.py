@@ -287,6 +287,9 @@ def test_resume_continues_model_counters_and_log(tmp_path):
         lines = f.readlines()
     assert lines[0].startswith("wall_time,task") and sum(l.startswith("wall_time") for l in lines) == 1
     assert len(lines) > rows_before
+    times = [float(l.split(",")[0]) for l in lines[1:]]
+    assert min(times[rows_before - 1:]) >= max(times[:rows_before - 1])   # wall time goes on across the resume
+    assert msc.load_checkpoint(path)["elapsed"] >= saved["elapsed"]
     # the schedule is a function of the counters: the resumed rate equals the uninterrupted one
     assert msc.anneal(resumed["lr_heads"]["c"], first["c"], resumed["thresholds"]["c"]) == pytest.approx(
         5e-3 + (1e-4 - 5e-3) * first["c"] / 800)
