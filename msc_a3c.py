@@ -719,14 +719,19 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
     import matplotlib                                   # optional: only --plot needs it
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4), squeeze=False)
-    for ax, (task, lines) in zip(axes[0], curves.items()):
+    cols = min(2, len(curves))
+    rows = (len(curves) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    for ax in axes.flat[len(curves):]:
+        ax.set_visible(False)
+    for ax, (task, lines) in zip(axes.flat, curves.items()):
         for name, points in lines:
             k = max(1, min(smooth, len(points)))
             mean = np.convolve(points[:, 1], np.ones(k) / k, mode="valid")
             ax.plot(points[k - 1:, 0], mean, label=name)
         ax.set_title(f"{TASKS[task]['title']} ({task})")
         ax.set_xlabel("agent steps of the task (T_i)")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.set_ylabel(f"episode reward, mean of {smooth}")
         ax.legend(fontsize=7)
     fig.tight_layout()
