@@ -139,21 +139,20 @@ class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics."""
 
     def __init__(self, task, seed):
-        vzd = vizdoom
         self.spec = TASKS[task]
         self.rng = np.random.default_rng(seed)
-        game = vzd.DoomGame()
+        game = vizdoom.DoomGame()
         game.load_config(os.path.join(SCENARIOS, self.spec["cfg"]))
         game.set_doom_scenario_path(wad_path(task))
-        game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
-        game.set_screen_format(vzd.ScreenFormat.GRAY8)
+        game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
+        game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
         game.set_window_visible(False)
         game.set_sound_enabled(False)
         game.set_seed(int(seed) % (2 ** 31))
         game.init()
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
-        self.variables = {m: getattr(vzd.GameVariable, MEASURE_VARIABLES[m]) for m in self.spec["measures"]}
+        self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m]) for m in self.spec["measures"]}
 
     def reset(self):
         """Start an episode (on a randomly chosen map name, for random starts) and return its first frame."""
