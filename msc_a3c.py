@@ -681,10 +681,11 @@ def evaluation_table(paths, episodes, seed, out):
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
         rows.append(row)
     print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}")
-    print(f"{'agent':40s} " + " ".join(f"{label[m]:>17s}" for m in measures))
+    print(f"{'agent, run folder, T':60s} " + " ".join(f"{label[m]:>17s}" for m in measures))
     for row in rows:
-        name = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
-        print(f"{name:40s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
+        kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
+        name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
+        print(f"{name:60s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
     with open(out, "w", newline="") as f:
         writer = csv.DictWriter(f, list(rows[0]))
         writer.writeheader()
