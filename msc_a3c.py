@@ -324,6 +324,15 @@ def close_quietly(env):
 
 
 def worker(run, thread_id, task, phase="train"):
+    """A worker thread: run the actor-learner; any error is recorded and stops the whole run."""
+    try:
+        actor_learner(run, thread_id, task, phase)
+    except BaseException as error:                                    # noqa: BLE001 - reported by main
+        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
+        run.stop.set()
+
+
+def actor_learner(run, thread_id, task, phase):
     """One asynchronous actor-learner of Algorithm 1 playing `task` until T_i passes Threshold_i.
 
     phase "env" steps the game with random actions and "act" adds the policy's forward pass;
@@ -444,9 +453,6 @@ def worker(run, thread_id, task, phase="train"):
                     state, episode_reward, episode_length = restart(error)
             else:
                 frames[0] = frames[n]
-    except BaseException as error:                                    # noqa: BLE001 - reported by main
-        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
-        run.stop.set()
     finally:
         close_quietly(env)
 

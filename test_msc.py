@@ -267,6 +267,22 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
     assert state["counters"]["T"] > 0
 
 
+def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
+    config = tiny_config(tmp_path)
+    starts = []
+
+    def broken_engine(task, seed):
+        starts.append(task)
+        if task == "s":
+            raise vizdoom.ViZDoomUnexpectedExitException("engine died at start")
+        return CueEnv(task, seed)
+
+    with pytest.raises(RuntimeError, match="the s game failed to start 5 times"):
+        msc.train(config, make_env=broken_engine, quiet=True)
+    assert starts.count("s") == 2 * msc.MAX_GAME_STARTS            # two s threads, five tries each
+    assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
+
+
 def test_resume_continues_model_counters_and_log(tmp_path):
     config = tiny_config(tmp_path, "--steps", "400")
     first, _ = msc.train(config, make_env=CueEnv, quiet=True)
