@@ -1,6 +1,6 @@
 """Master-Slave Curriculum A3C: a one-file reference implementation.
 
-Paper: "Master-Slave Curriculum Design for Reinforcement Learning" (IJCAI 2018).
+Paper: "Master-Slave Curriculum Design for Reinforcement Learning".
 A master agent (the target task) and slave agents (subtasks with their own action
 spaces) are trained at once by asynchronous advantage actor-critic (A3C) threads that
 share one perception network (a four-layer CNN and an LSTM) and each own a decision
