@@ -403,6 +403,8 @@ def actor_learner(run, thread_id, task, phase):
                         frames[n, :-1] = frames[n - 1, 1:]
                         frames[n, -1] = frame
             except ENGINE_ERRORS as error:
+                if run.stop.is_set():        # stopping: a terminal's Ctrl-C reaches the engines too
+                    break
                 state, episode_reward, episode_length = restart(error)
                 continue
             if n == 0:                                                # stopped before the first step
@@ -450,6 +452,8 @@ def actor_learner(run, thread_id, task, phase):
                     run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
                     state, episode_reward, episode_length = new_episode()
                 except ENGINE_ERRORS as error:
+                    if run.stop.is_set():
+                        break
                     state, episode_reward, episode_length = restart(error)
             else:
                 frames[0] = frames[n]

@@ -395,7 +395,8 @@ def surviving(pids, wait=3.0):
 def start_training(run_dir, threads="2", steps="1000000"):
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), "--target", "s", "--subtasks", "c",
                              "--threads", threads, "--steps", steps, "--run-dir", str(run_dir)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=HERE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=HERE,
+                            start_new_session=True)   # its own process group, as in a terminal
     deadline = time.time() + 60
     while time.time() < deadline and not (run_dir / "episodes.csv").exists():
         time.sleep(0.2)
@@ -405,18 +406,22 @@ def start_training(run_dir, threads="2", steps="1000000"):
     return proc
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig):
+@pytest.mark.parametrize("sig, group", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)])
+def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
     run_dir = tmp_path / "sig"
     proc = start_training(run_dir)
     engines = engine_pids(proc.pid)
     assert len(engines) == 2
     sent = time.time()
-    proc.send_signal(sig)
+    if group:                                  # a terminal's Ctrl-C: the engines get SIGINT too
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     out, err = proc.communicate(timeout=30)
     assert time.time() - sent < 10
     assert proc.returncode == 128 + sig
     assert f"checkpoint: {run_dir / 'checkpoint.pt'}" in out
+    assert "restarting" not in err, err                          # no game is restarted while stopping
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["counters"]["T"] > 0
     assert not surviving(engines), "an engine outlived the trainer"
