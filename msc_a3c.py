@@ -227,6 +227,13 @@ class MasterSlaveNet(nn.Module):
         return out[:, :-1], out[:, -1]
 
 
+def act(net, frames, state, task, generator):
+    """Sample a_t from pi(. | s_t) of `task`'s head, the only one that acts (3.3) -> (a_t, new LSTM state)."""
+    state = net.perceive(frames, state)
+    logits, _ = net.decide(state[0], task)
+    return torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item(), state
+
+
 def flatten_into(params):
     """Make `params` views of one new contiguous vector, so syncs and updates are single tensor ops."""
     flat = torch.cat([p.detach().reshape(-1) for p in params])
@@ -389,9 +396,7 @@ def actor_learner(run, thread_id, task, phase):
                         action = int(torch.randint(n_actions, (1,), generator=generator))
                     else:
                         with compute, torch.no_grad():
-                            state = local.perceive(torch.from_numpy(frames[n:n + 1]), state)
-                            logits, _ = local.decide(state[0], task)
-                            action = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
+                            action, state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
                     t1 = clock()
                     reward, done, frame = env.step(action)            # a_t, then r_t and s_t+1
                     timer["forward"] += t1 - t0
@@ -655,9 +660,7 @@ def evaluate(state, episodes, seed, make_env=DoomTask):
                 zero = torch.zeros(1, LSTM_SIZE)
                 state_hc, total, length, done = (zero, zero.clone()), 0.0, 0, False
                 while not done:
-                    state_hc = net.perceive(torch.from_numpy(frames), state_hc)
-                    logits, _ = net.decide(state_hc[0], task)
-                    action = torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()
+                    action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
                     reward, done, frame = env.step(action)
                     total, length = total + reward, length + 1
                     if not done:
