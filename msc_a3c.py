@@ -227,6 +227,11 @@ class MasterSlaveNet(nn.Module):
         return out[:, :-1], out[:, -1]
 
 
+def zero_state():
+    """The LSTM state (h, c) at the start of an episode."""
+    return torch.zeros(1, LSTM_SIZE), torch.zeros(1, LSTM_SIZE)
+
+
 def act(net, frames, state, task, generator):
     """Sample a_t from pi(. | s_t) of `task`'s head, the only one that acts (3.3) -> (a_t, new LSTM state)."""
     state = net.perceive(frames, state)
@@ -368,8 +373,7 @@ def actor_learner(run, thread_id, task, phase):
 
     def new_episode():
         frames[0] = env.reset()                # a new episode's stack repeats its first frame
-        zero = torch.zeros(1, LSTM_SIZE)
-        return (zero, zero.clone()), 0.0, 0
+        return zero_state(), 0.0, 0
 
     def restart(error):
         """The game died: close it, start a new one, and begin a fresh episode (the rollout is dropped)."""
@@ -657,8 +661,7 @@ def evaluate(state, episodes, seed, make_env=DoomTask):
         with torch.no_grad():
             for _ in range(episodes):
                 frames[0] = env.reset()
-                zero = torch.zeros(1, LSTM_SIZE)
-                state_hc, total, length, done = (zero, zero.clone()), 0.0, 0, False
+                state_hc, total, length, done = zero_state(), 0.0, 0, False
                 while not done:
                     action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
                     reward, done, frame = env.step(action)
