@@ -62,6 +62,8 @@ MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items"]
 
@@ -203,7 +205,8 @@ class MasterSlaveNet(nn.Module):
 
     def cnn(self, frames):
         """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
-        x = frames.float().mul_(1.0 / 255.0)
+        # Channels-last: torch's CPU convolutions run about twice as fast on it at these sizes.
+        x = frames.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = F.elu(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
         return x.flatten(1)
@@ -271,6 +274,36 @@ class SharedRMSProp:
         for theta, g, d in zip(self.params, self.g, grads):
             g.mul_(self.alpha).addcmul_(d, d, value=1.0 - self.alpha)   # eq. (5)
             theta.addcdiv_(d, g.add(self.eps).sqrt_(), value=-lr)       # eq. (6)
+
+
+class RolloutSlots:
+    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served."""
+
+    def __init__(self, n):
+        self.free, self.mutex, self.waiting = n, threading.Lock(), collections.deque()
+
+    def __enter__(self):
+        with self.mutex:
+            if self.free:
+                self.free -= 1
+                return
+            turn = threading.Lock()
+            turn.acquire()
+            self.waiting.append(turn)
+        turn.acquire()                   # released by the thread that hands its slot over
+
+    def __exit__(self, *exc):
+        with self.mutex:
+            if self.waiting:
+                self.waiting.popleft().release()
+            else:
+                self.free += 1
+
+
+def batch_scheduling():
+    """Linux: mark this thread, and the engine it starts, as a batch job, preempted less on wake-ups."""
+    if hasattr(os, "SCHED_BATCH"):
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
 def anneal(initial, counter, threshold, final=LR_FINAL):
@@ -351,6 +384,7 @@ def actor_learner(run, thread_id, task, phase):
     both learn nothing and exist for --benchmark.
     """
     torch.set_num_threads(1)
+    batch_scheduling()
     seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
     generator = torch.Generator().manual_seed(seed)
     if thread_id in run.rng_states:
@@ -369,7 +403,6 @@ def actor_learner(run, thread_id, task, phase):
     rewards = np.zeros(T_MAX, dtype=np.float32)
     timer = run.timers[thread_id]
     clock = time.perf_counter
-    compute = run.compute[thread_id % len(run.compute)]   # torch work waits for this thread's core slot
 
     def new_episode():
         frames[0] = env.reset()                # a new episode's stack repeats its first frame
@@ -390,42 +423,44 @@ def actor_learner(run, thread_id, task, phase):
     bad_in_a_row = 0
     try:
         while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
-            local_flat["perception"].copy_(shared["perception"])      # synchronise theta^p' = theta^p
-            local_flat[task].copy_(shared[task])                      # and theta_i^d' = theta_i^d
-            start_state, done, n = state, False, 0
-            try:
-                while not done and n < T_MAX and not run.stop.is_set():   # "until terminal s_t or t - t_start == t_max"
-                    t0 = clock()
-                    if phase == "env":
-                        action = int(torch.randint(n_actions, (1,), generator=generator))
-                    else:
-                        with compute, torch.no_grad():
-                            action, state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
-                    t1 = clock()
-                    reward, done, frame = env.step(action)            # a_t, then r_t and s_t+1
-                    timer["forward"] += t1 - t0
-                    timer["env"] += clock() - t1
-                    actions[n], rewards[n] = action, reward * scale
-                    episode_reward += reward
-                    n += 1
-                    if not done:
-                        frames[n, :-1] = frames[n - 1, 1:]
-                        frames[n, -1] = frame
-            except ENGINE_ERRORS as error:
-                if run.stop.is_set():        # stopping: a terminal's Ctrl-C reaches the engines too
+            t0 = clock()
+            with run.slots:                                           # this thread's turn to run a rollout
+                timer["wait"] += clock() - t0
+                local_flat["perception"].copy_(shared["perception"])  # synchronise theta^p' = theta^p
+                local_flat[task].copy_(shared[task])                  # and theta_i^d' = theta_i^d
+                start_state, done, n = state, False, 0
+                try:
+                    while not done and n < T_MAX and not run.stop.is_set():   # "until terminal s_t or t - t_start == t_max"
+                        t0 = clock()
+                        if phase == "env":
+                            action = int(torch.randint(n_actions, (1,), generator=generator))
+                        else:
+                            with torch.no_grad():
+                                action, state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
+                        t1 = clock()
+                        reward, done, frame = env.step(action)        # a_t, then r_t and s_t+1
+                        timer["forward"] += t1 - t0
+                        timer["env"] += clock() - t1
+                        actions[n], rewards[n] = action, reward * scale
+                        episode_reward += reward
+                        n += 1
+                        if not done:
+                            frames[n, :-1] = frames[n - 1, 1:]
+                            frames[n, -1] = frame
+                except ENGINE_ERRORS as error:
+                    if run.stop.is_set():    # stopping: a terminal's Ctrl-C reaches the engines too
+                        break
+                    state, episode_reward, episode_length = restart(error)
+                    continue
+                if n == 0:                                            # stopped before the first step
                     break
-                state, episode_reward, episode_length = restart(error)
-                continue
-            if n == 0:                                                # stopped before the first step
-                break
-            with run.lock:
-                run.counters["T"] += n                                # Algorithm 1: T <- T + 1 per step
-                run.counters[task] += n                               # and T_i <- T_i + 1
-                T, T_i = run.counters["T"], run.counters[task]
-            episode_length += n
-            if phase == "train":
-                t0 = clock()
-                with compute:
+                with run.lock:
+                    run.counters["T"] += n                            # Algorithm 1: T <- T + 1 per step
+                    run.counters[task] += n                           # and T_i <- T_i + 1
+                    T, T_i = run.counters["T"], run.counters[task]
+                episode_length += n
+                if phase == "train":
+                    t0 = clock()
                     # Recompute the rollout with gradients: the CNN on all frames at once, the LSTM
                     # unrolled from the state saved at t_start. Same theta' throughout, so the same
                     # gradient as keeping the acting graph. A non-terminal s_t rides along for R.
@@ -454,8 +489,8 @@ def actor_learner(run, thread_id, task, phase):
                             run.bad_updates[task] += 1
                         if bad_in_a_row >= MAX_BAD_UPDATES:
                             raise FloatingPointError(f"{bad_in_a_row} non-finite gradients in a row")
-                timer["backward"] += t1 - t0
-                timer["update"] += clock() - t1
+                    timer["backward"] += t1 - t0
+                    timer["update"] += clock() - t1
             if done:
                 try:
                     run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
@@ -547,7 +582,7 @@ def new_run(config, make_env, resume_state=None, threads=None):
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
-        compute=[threading.Lock() for _ in range((os.cpu_count() or 1) + 1)],   # slots: cores + 1
+        slots=RolloutSlots(CORES + ROLLOUT_SLOTS_OVER_CORES),
         rng_states=rng_states, generators={},
         timers=[collections.defaultdict(float) for _ in threads], ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
@@ -783,13 +818,12 @@ def benchmark(config, seconds, make_env=DoomTask):
         wall = window["end"] - window["start"]
         results[name] = (window["T_end"] - window["T"]) / wall
         shares[name] = {k: np.mean([e.get(k, 0) - b.get(k, 0) for b, e in zip(window["timers"], window["timers_end"])])
-                        / wall for k in ("env", "forward", "backward", "update")}
+                        / wall for k in ("wait", "env", "forward", "backward", "update")}
         print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s {results[name] * FRAME_SKIP:8.0f} "
               f"frames/s | per thread, share of wall time: " +
               " ".join(f"{k} {v:.0%}" for k, v in shares[name].items()), flush=True)
-    cores = os.cpu_count() or 1
-    scaling = results["train"] / (results["train1"] * cores)
-    print(f"scaling: train / (train1 x {cores} cores) = {scaling:.2f}; peak memory {peak_rss_mb():.0f} MB")
+    scaling = results["train"] / (results["train1"] * CORES)
+    print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak_rss_mb():.0f} MB")
     print("benchmark: " + " ".join(f"{k}={results[k]:.0f}" for k in ("env", "act", "train1", "train"))
           + f" steps/s scaling={scaling:.2f}", flush=True)
     return results, scaling

@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -155,6 +156,50 @@ def test_assign_threads_and_thresholds():
     assert msc.thresholds("battle", threads, 1000) == {"battle": 1000, "c": 375, "cn": 375, "s": 250}
 
 
+def test_rollout_slots_hold_back_the_rest_and_serve_in_arrival_order():
+    slots = msc.RolloutSlots(1)
+    order, threads = [], []
+    slots.__enter__()                                            # this thread holds the only slot
+
+    def rollout(name):
+        with slots:
+            order.append(name)
+
+    for name in ("first", "second", "third"):
+        threads.append(threading.Thread(target=rollout, args=(name,)))
+        threads[-1].start()
+        while len(slots.waiting) < len(threads):                 # queued in this order
+            time.sleep(0.001)
+    time.sleep(0.05)
+    assert order == []                                           # nobody runs while the slot is taken
+    slots.__exit__(None, None, None)
+    for t in threads:
+        t.join(5)
+    assert order == ["first", "second", "third"] and slots.free == 1
+
+
+def test_rollout_slots_never_exceed_their_number():
+    slots, lock = msc.RolloutSlots(3), threading.Lock()
+    inside, peak = [0], [0]
+
+    def rollouts():
+        for _ in range(20):
+            with slots:
+                with lock:
+                    inside[0] += 1
+                    peak[0] = max(peak[0], inside[0])
+                time.sleep(0.001)
+                with lock:
+                    inside[0] -= 1
+
+    threads = [threading.Thread(target=rollouts) for _ in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert peak[0] == 3 and inside[0] == 0 and slots.free == 3
+
+
 def test_rollout_recompute_equals_acting_steps():
     torch.manual_seed(0)
     net = msc.MasterSlaveNet({"s": 6})
@@ -190,6 +235,25 @@ def test_master_slave_run_learns_the_cue_task(tmp_path):
     rewards = [r["reward"] * 0.01 for r in msc.evaluate(state, 50, seed=123, make_env=CueEnv)]
     random_policy = CueEnv.LENGTH / 3
     assert np.mean(rewards) > 2 * random_policy, np.mean(rewards)
+
+
+def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path, monkeypatch):
+    monkeypatch.setattr(msc, "CORES", 1)                          # 1 + 1 = 2 slots for 8 threads
+    monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
+    config = tiny_config(tmp_path, "--threads", "8", "--steps", "2000")
+    counters, run = msc.train(config, make_env=CueEnv, quiet=True)
+    assert run.slots.free == 2 and counters["c"] > 2000 and counters["s"] > 2000
+    with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
+        per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
+    # one CueEnv episode per turn: served in arrival order, every thread gets about the same number
+    assert per_thread.min() > 0 and per_thread.max() - per_thread.min() <= 3, per_thread
+
+    config = tiny_config(tmp_path, "--threads", "8", "--steps", "1000000000", name="stopped")
+    threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT)).start()
+    started = time.time()
+    counters, run = msc.train(config, make_env=CueEnv, quiet=True)
+    assert run.signal == signal.SIGINT and time.time() - started < 10
+    assert msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))["counters"]["T"] == counters["T"]
 
 
 # ---------------------------------------------------------------------------
