@@ -60,6 +60,7 @@ CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
+SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
@@ -637,10 +638,12 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
             run.recent[task].append(reward)
 
     def on_signal(signum, _frame):
-        if run.signal is not None:          # a second Ctrl-C: leave now; the last checkpoint is intact
-            kill_engines()
+        if run.signal is not None:
+            if time.time() - run.signalled < SAME_SIGNAL_SECONDS:   # timeout(1) signals us, then our group
+                return
+            kill_engines()                  # a second Ctrl-C: leave now; the last checkpoint is intact
             os._exit(128 + signum)
-        run.signal = signum
+        run.signal, run.signalled = signum, time.time()
         run.stop.set()
         print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
               f"(again to quit at once)", file=sys.stderr, flush=True)

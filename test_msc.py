@@ -470,14 +470,19 @@ def start_training(run_dir, threads="2", steps="1000000"):
     return proc
 
 
-@pytest.mark.parametrize("sig, group", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)])
+@pytest.mark.parametrize("sig, group", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True),
+                                        (signal.SIGINT, "timeout")])
 def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
     run_dir = tmp_path / "sig"
     proc = start_training(run_dir)
     engines = engine_pids(proc.pid)
     assert len(engines) == 2
     sent = time.time()
-    if group:                                  # a terminal's Ctrl-C: the engines get SIGINT too
+    if group == "timeout":                     # timeout(1): the trainer, then its whole group; the second
+        os.kill(proc.pid, sig)                 # may land after the first was handled, and is no second Ctrl-C
+        time.sleep(0.02)
+        os.killpg(proc.pid, sig)
+    elif group:                                # a terminal's Ctrl-C: the engines get SIGINT too
         os.killpg(proc.pid, sig)
     else:
         proc.send_signal(sig)
@@ -497,7 +502,7 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path):
     time.sleep(1)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.05)
+    time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=30)
     assert proc.returncode in (130, 128 + signal.SIGINT)
