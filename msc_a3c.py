@@ -303,8 +303,10 @@ class RolloutSlots:
 
 def batch_scheduling():
     """Linux: mark this thread, and the engine it starts, as a batch job, preempted less on wake-ups."""
-    if hasattr(os, "SCHED_BATCH"):
+    try:
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):      # not Linux, or a sandbox that refuses it: only slower
+        pass
 
 
 def anneal(initial, counter, threshold, final=LR_FINAL):

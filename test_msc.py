@@ -237,6 +237,24 @@ def test_master_slave_run_learns_the_cue_task(tmp_path):
     assert np.mean(rewards) > 2 * random_policy, np.mean(rewards)
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policy")
+def test_batch_scheduling_covers_the_worker_and_what_it_starts_not_the_main_thread():
+    seen = {}
+
+    def worker():
+        msc.batch_scheduling()
+        child = subprocess.Popen(["sleep", "5"])              # as a game's engine is started
+        seen["thread"], seen["child"] = os.sched_getscheduler(0), os.sched_getscheduler(child.pid)
+        child.kill()
+        child.wait()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(10)
+    assert seen == {"thread": os.SCHED_BATCH, "child": os.SCHED_BATCH}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
 def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path, monkeypatch):
     monkeypatch.setattr(msc, "CORES", 1)                          # 1 + 1 = 2 slots for 8 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
