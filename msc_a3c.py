@@ -206,7 +206,7 @@ class MasterSlaveNet(nn.Module):
 
     def cnn(self, frames):
         """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
-        # Channels-last: torch's CPU convolutions run about twice as fast on it at these sizes.
+        # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
         x = frames.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = F.elu(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
