@@ -364,6 +364,12 @@ def kill_engines():
                 pass
 
 
+def quit_at_once(signum, _frame):
+    """Leave now, taking the engines along: used where no checkpoint is pending (before and after a run)."""
+    kill_engines()
+    os._exit(128 + signum)
+
+
 def close_quietly(env):
     try:
         env.close()
@@ -643,8 +649,7 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
         if run.signal is not None:
             if time.time() - run.signalled < SAME_SIGNAL_SECONDS:   # timeout(1) signals us, then our group
                 return
-            kill_engines()                  # a second Ctrl-C: leave now; the last checkpoint is intact
-            os._exit(128 + signum)
+            quit_at_once(signum, _frame)    # a second Ctrl-C: leave now; the last checkpoint is intact
         run.signal, run.signalled = signum, time.time()
         run.stop.set()
         print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
@@ -668,16 +673,18 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
         handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     start_counters = dict(run.counters)
     try:
-        run_workers(run, "train", on_tick)
-    finally:
-        path = save_checkpoint(run)
-        csv_file.close()
+        try:
+            run_workers(run, "train", on_tick)
+        finally:
+            path = save_checkpoint(run)
+            csv_file.close()
+        if not quiet:
+            line = status_line(run, started, (started, start_counters["T"]))[0]
+            print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
+            print(f"checkpoint: {path}", flush=True)
+    finally:                                # a signal during the last lines is still a repeat, not a traceback
         for s, h in handlers.items():
             signal.signal(s, h)
-    if not quiet:
-        line = status_line(run, started, (started, start_counters["T"]))[0]
-        print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
-        print(f"checkpoint: {path}", flush=True)
     if run.errors:
         raise RuntimeError("; ".join(run.errors))
     return dict(run.counters), run
@@ -984,6 +991,8 @@ def main(argv=None):
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
+    for s in (signal.SIGINT, signal.SIGTERM):   # from here on, and after the run, a signal just quits
+        signal.signal(s, quit_at_once)
     try:
         _, run = train(config, resume_state=state)
     except RuntimeError as error:

@@ -514,16 +514,22 @@ def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
     assert not surviving(engines), "an engine outlived the trainer"
 
 
-def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path):
+@pytest.mark.parametrize("when", ["while stopping", "after the checkpoint"])
+def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     run_dir = tmp_path / "twice"
     proc = start_training(run_dir, threads="3")
     time.sleep(1)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
-    time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)
+    if when == "while stopping":                                 # may also land after the stop ended
+        time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)
+    else:                                                        # the trainer is down to its exit
+        while not proc.stdout.readline().startswith("checkpoint:"):
+            pass
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=30)
-    assert proc.returncode in (130, 128 + signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert not surviving(engines), "an engine outlived the trainer"
     if (run_dir / "checkpoint.pt").exists():                      # whatever is there is a whole checkpoint
         torch.load(run_dir / "checkpoint.pt", weights_only=True)
