@@ -364,6 +364,11 @@ def kill_engines():
                 pass
 
 
+def leave_cleanly(signum, _frame):
+    """--eval, --plot, --benchmark: a stop signal unwinds (games closed on the way) and exits 128 + signal."""
+    raise SystemExit(128 + signum)
+
+
 def quit_at_once(signum, _frame):
     """Leave now, taking the engines along: used where no checkpoint is pending (before and after a run)."""
     kill_engines()
@@ -965,6 +970,9 @@ def resume_config(args):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if argv is None:                          # the command line; a caller's own handlers are left alone
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, leave_cleanly)
     if args.eval:
         evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
                          args.out or "evaluation.csv")
@@ -991,8 +999,9 @@ def main(argv=None):
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
-    for s in (signal.SIGINT, signal.SIGTERM):   # from here on, and after the run, a signal just quits
-        signal.signal(s, quit_at_once)
+    if argv is None:                          # from here on, and after the run, a signal just quits
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, quit_at_once)
     try:
         _, run = train(config, resume_state=state)
     except RuntimeError as error:

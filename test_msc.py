@@ -528,11 +528,38 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
             pass
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    # 130, or killed by SIGINT itself if it lands while Python exits (its teardown restores the
+    # default handlers); a shell reports both as 130
+    assert proc.returncode in (130, -signal.SIGINT), err
     assert not surviving(engines), "an engine outlived the trainer"
     if (run_dir / "checkpoint.pt").exists():                      # whatever is there is a whole checkpoint
         torch.load(run_dir / "checkpoint.pt", weights_only=True)
+
+
+@pytest.mark.parametrize("command, sig", [("eval", signal.SIGINT), ("benchmark", signal.SIGTERM)])
+def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, command, sig):
+    table = tmp_path / "table.csv"
+    if command == "eval":
+        assert cli("--target", "s", "--subtasks", "none", "--threads", "1", "--steps", "1",
+                   "--run-dir", str(tmp_path / "tiny")).returncode == 0
+        args = ["--eval", str(tmp_path / "tiny" / "checkpoint.pt"), "--episodes", "1000", "--out", str(table)]
+    else:
+        args = ["--benchmark", "60", "--target", "s", "--subtasks", "c", "--threads", "2"]
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=HERE)
+    deadline = time.time() + 60
+    while time.time() < deadline and not engine_pids(proc.pid):
+        time.sleep(0.2)
+    time.sleep(2)
+    engines = engine_pids(proc.pid)
+    assert engines
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + sig, err
+    assert "Traceback" not in err, err
+    assert not table.exists()                                    # no half table
+    assert not surviving(engines), "an engine outlived the command"
 
 
 def test_killed_engine_is_restarted_and_the_run_goes_on(tmp_path):
