@@ -365,12 +365,12 @@ def kill_engines():
 
 
 def leave_cleanly(signum, _frame):
-    """--eval, --plot, --benchmark: a stop signal unwinds (games closed on the way) and exits 128 + signal."""
+    """The command line outside a training run: a stop signal unwinds, closing games, and exits 128 + signal."""
     raise SystemExit(128 + signum)
 
 
 def quit_at_once(signum, _frame):
-    """Leave now, taking the engines along: used where no checkpoint is pending (before and after a run)."""
+    """Leave now, killing the engines: a second Ctrl-C, or any signal once the run's checkpoint is written."""
     kill_engines()
     os._exit(128 + signum)
 
@@ -999,7 +999,7 @@ def main(argv=None):
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
-    if argv is None:                          # from here on, and after the run, a signal just quits
+    if argv is None:                          # around the run (train has its own handler inside it): just quit
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, quit_at_once)
     try:
