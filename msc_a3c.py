@@ -56,6 +56,8 @@ CONV_CHANNELS = 32
 LSTM_SIZE = 256
 GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice; see README)
 STATUS_SECONDS = 10
+ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
+STEPS_PER_CORE = 550           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
@@ -65,6 +67,9 @@ DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not give
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
+RECORD_MAX_STEPS = 3000        # --record keeps at most this many agent steps (about 6 minutes of play)
+RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
+RECORD_QUALITY = 70            # WebP quality: about 2.6 kB per 160x120 frame
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items"]
 
@@ -163,14 +168,16 @@ class DoomTask:
         if len(maps) > 1:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
         self.game.new_episode()
-        return preprocess(self.game.get_state().screen_buffer)
+        self.screen = self.game.get_state().screen_buffer
+        return preprocess(self.screen)
 
     def step(self, action):
         """Play one agent step: (reward, done, next frame or None when done)."""
         reward = self.game.make_action(self.buttons[action], FRAME_SKIP)
         if self.game.is_episode_finished():
             return reward, True, None
-        return reward, False, preprocess(self.game.get_state().screen_buffer)
+        self.screen = self.game.get_state().screen_buffer   # the full screen, kept for --record
+        return reward, False, preprocess(self.screen)
 
     def measures(self):
         """The task's measures at this moment (health, kills, items where they apply)."""
@@ -561,14 +568,29 @@ def load_checkpoint(path):
     return state
 
 
-def status_line(run, started, last):
-    """Elapsed time, T, speed, and per task T_i, learning rate and mean reward of recent episodes."""
+def duration(seconds):
+    """Seconds as 1h02m, 3m05s or 42s."""
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
+
+
+def status_line(run, started, history):
+    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward.
+
+    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest.
+    """
     now = time.time()
     with run.lock:
         counters = dict(run.counters)
-    rate = (counters["T"] - last[1]) / max(now - last[0], 1e-9)
-    parts = [f"[{now - started:7.0f}s] T={counters['T']} {rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s "
-             f"rss={resident_mb():.0f}MB"]
+    T = counters["T"]
+    rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
+    window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
+    left = max(run.total_steps - T, 0)
+    eta = duration(left / window_rate) if window_rate > 0 else "?"
+    parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
+             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
     for task in run.config["tasks"]:
         recent = run.recent[task]
         mean = f"{np.mean(recent):.2f}" if recent else "-"
@@ -576,7 +598,7 @@ def status_line(run, started, last):
         faults = "".join(f" {name}={counts[task]}" for name, counts in
                          (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
         parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
-    return " | ".join(parts), (now, counters["T"])
+    return " | ".join(parts), (now, T)
 
 
 def new_run(config, make_env, resume_state=None, threads=None):
@@ -660,12 +682,14 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
         print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
               f"(again to quit at once)", file=sys.stderr, flush=True)
 
-    clock = {"status": (started, run.counters["T"]), "checkpoint": started}
+    history = collections.deque([(started, run.counters["T"])], maxlen=ETA_WINDOW // STATUS_SECONDS + 1)
+    clock = {"checkpoint": started}
 
     def on_tick():
         now = time.time()
-        if now - clock["status"][0] >= STATUS_SECONDS:
-            line, clock["status"] = status_line(run, started, clock["status"])
+        if now - history[-1][0] >= STATUS_SECONDS:
+            line, point = status_line(run, started, history)
+            history.append(point)
             if not quiet:
                 print(line, flush=True)
         if now - clock["checkpoint"] >= CHECKPOINT_SECONDS:
@@ -684,7 +708,7 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
             path = save_checkpoint(run)
             csv_file.close()
         if not quiet:
-            line = status_line(run, started, (started, start_counters["T"]))[0]
+            line = status_line(run, started, [(started, start_counters["T"])])[0]
             print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
             print(f"checkpoint: {path}", flush=True)
     finally:                                # a signal during the last lines is still a repeat, not a traceback
@@ -698,8 +722,11 @@ def train(config, make_env=DoomTask, resume_state=None, quiet=False):
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
-def evaluate(state, episodes, seed, make_env=DoomTask):
-    """Play the checkpoint's target task for `episodes` episodes; return reward, length and measures of each."""
+def evaluate(state, episodes, seed, make_env=DoomTask, record=None):
+    """Play the checkpoint's target task for `episodes` episodes; return reward, length and measures of each.
+
+    record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent saw.
+    """
     config = state["config"]
     task = config["target"]
     net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in config["tasks"]})
@@ -715,6 +742,8 @@ def evaluate(state, episodes, seed, make_env=DoomTask):
                 frames[0] = env.reset()
                 state_hc, total, length, done = zero_state(), 0.0, 0, False
                 while not done:
+                    if record is not None and len(record) < RECORD_MAX_STEPS:
+                        record.append((env.screen, len(results) + 1, length, total, env.measures()))
                     action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
                     reward, done, frame = env.step(action)
                     total, length = total + reward, length + 1
@@ -727,8 +756,11 @@ def evaluate(state, episodes, seed, make_env=DoomTask):
     return results
 
 
-def evaluation_table(paths, episodes, seed, out):
-    """Table 1: one row per checkpoint with mean and standard deviation of reward, Frag and Items."""
+def evaluation_table(paths, episodes, seed, out, record=None):
+    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items.
+
+    record: an animated WebP file that receives the episodes played (of its one checkpoint).
+    """
     states = [load_checkpoint(p) for p in paths]
     targets = {s["config"]["target"] for s in states}
     if len(targets) > 1:
@@ -736,11 +768,11 @@ def evaluation_table(paths, episodes, seed, out):
     if os.path.exists(out):
         fail(f"{out} exists; choose another --out for the evaluation table")
     task = targets.pop()
-    measures = ["reward"] + [m for m in ("kills", "items", "health") if m in TASKS[task]["measures"]]
-    label = {"reward": "Reward", "kills": "Frag", "items": "Items", "health": "Health"}
-    rows = []
+    measures = ["reward", "length"] + [m for m in ("kills", "items", "health") if m in TASKS[task]["measures"]]
+    label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "health": "Health"}
+    rows, screens = [], None if record is None else []
     for path, state in zip(paths, states):
-        results = evaluate(state, episodes, seed)
+        results = evaluate(state, episodes, seed, record=screens)
         config = state["config"]
         row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
@@ -759,6 +791,26 @@ def evaluation_table(paths, episodes, seed, out):
         writer.writeheader()
         writer.writerows(rows)
     print(f"table: {out}")
+    if record is not None:
+        write_recording(screens, record, task)
+
+
+def write_recording(screens, path, task):
+    """An animated WebP of the screens at the game's resolution with a caption below, one frame per agent step."""
+    from PIL import Image, ImageDraw                    # optional: only --record needs it
+    frames = []
+    for screen, episode, step, reward, measures in screens:
+        image = Image.new("L", (screen.shape[1], screen.shape[0] + RECORD_CAPTION))
+        image.paste(Image.fromarray(screen, "L"))
+        lines = [f"{task} ep {episode} step {step} R {round(reward, 2):g}",
+                 "  ".join(f"{m} {v:g}" for m, v in measures.items())]
+        ImageDraw.Draw(image).multiline_text((2, screen.shape[0]), "\n".join(lines), fill=255, spacing=1)
+        frames.append(image)
+    step_ms = round(FRAME_SKIP * 1000 / 35)             # Doom runs 35 tics a second: real-time playback
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=step_ms, loop=0, quality=RECORD_QUALITY)
+    episodes = len({s[1] for s in screens})
+    print(f"recording: {path} ({len(frames)} agent steps of {episodes} episode{'s' * (episodes > 1)}, "
+          f"{os.path.getsize(path) / 2 ** 20:.1f} MB)")
 
 
 # ---------------------------------------------------------------------------
@@ -896,11 +948,26 @@ def parse_args(argv):
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per agent for --eval")
     parser.add_argument("--plot", nargs="+", metavar="RUN_DIR", help="draw learning curves (Figures 4-6)")
     parser.add_argument("--out", help="file for --plot (PNG) or --eval (CSV, default evaluation.csv)")
+    parser.add_argument("--record", metavar="FILE.webp", help="with --eval of one checkpoint: also write the "
+                                                              "episodes played as an animated WebP")
     parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS",
                         help="measure throughput: env, act, train with 1 thread, train")
     args = parser.parse_args(argv)
     if sum(x is not None for x in (args.eval, args.plot, args.benchmark, args.resume)) > 1:
         fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
+    if args.record is not None:
+        if not args.eval or len(args.eval) != 1:
+            fail("--record goes with --eval of one checkpoint")
+        if not args.record.lower().endswith(".webp"):
+            fail(f"--record writes an animated WebP; name it FILE.webp, not {args.record!r}")
+        if os.path.exists(args.record):
+            fail(f"{args.record} exists; choose another --record file")
+        try:                      # optional; checked here so that a missing one stops before any game starts
+            from PIL import features
+        except ImportError:
+            fail("--record needs pillow: pip install pillow")
+        if not features.check("webp"):
+            fail("--record needs a pillow built with WebP (the PyPI wheels are)")
     return args
 
 
@@ -975,7 +1042,7 @@ def main(argv=None):
             signal.signal(s, leave_cleanly)
     if args.eval:
         evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
-                         args.out or "evaluation.csv")
+                         args.out or "evaluation.csv", args.record)
         return 0
     if args.plot:
         if not args.out:
@@ -999,6 +1066,11 @@ def main(argv=None):
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
+    total = sum(config["thresholds"].values())
+    left = total - (state["counters"]["T"] if state else 0)
+    speed = STEPS_PER_CORE * min(CORES, config["threads"])
+    print(f"steps: {total} in all tasks ({total * FRAME_SKIP} frames), {left} to go: roughly "
+          f"{duration(left / speed)} at {speed} agent steps/s ({STEPS_PER_CORE} per core, as benchmarked)", flush=True)
     if argv is None:                          # around the run (train has its own handler inside it): just quit
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, quit_at_once)

@@ -290,6 +290,9 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     (["--resume", "no/such/run"], "checkpoint not found"),
     (["--plot", "no/such/run", "--out", "x.png"], "not found"),
     (["--eval", "a.pt", "--benchmark", "3"], "separate commands"),
+    (["--record", "x.webp"], "one checkpoint"),
+    (["--eval", "a.pt", "b.pt", "--record", "x.webp"], "one checkpoint"),
+    (["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, words, capsys):
     with pytest.raises(SystemExit) as exit_:
@@ -400,7 +403,7 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     config = tiny_config(tmp_path, "--steps", "300")
     msc.train(config, make_env=CueEnv, quiet=True)
     monkeypatch.setattr(msc, "DoomTask", CueEnv)
-    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv,))
+    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv, None))
     ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
     out = tmp_path / "table.csv"
     assert msc.main(["--eval", ckpt, ckpt, "--episodes", "4", "--out", str(out)]) == 0
@@ -416,6 +419,18 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     png = tmp_path / "curves.png"
     assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monkeypatch):
+    monkeypatch.setattr(msc.time, "time", lambda: 1000.0)
+    run = msc.new_run(msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "none", "--steps", "2000",
+                                                       "--threads", "2"])), CueEnv)
+    run.counters.update(T=500, s=500)
+    # 300 steps in the last 60 s (5/s): 1500 left take 300 s; the last 10 s ran at 50/10 = 5 steps/s too
+    line, point = msc.status_line(run, 900.0, [(940.0, 200), (990.0, 450)])
+    assert point == (1000.0, 500)
+    assert "T=500 25.0% 5m00s left 5 steps/s 20 frames/s" in line, line
+    assert msc.duration(3725) == "1h02m" and msc.duration(59.6) == "1m00s" and msc.duration(42) == "42s"
 
 
 # ---------------------------------------------------------------------------
@@ -439,6 +454,28 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
             assert r["kills"] != "" and r["items"] != "" and r["health"] != ""
         if r["task"] == "s":
             assert r["kills"] in ("0.0", "1.0") and int(r["length"]) <= 2100 // msc.FRAME_SKIP
+
+
+def test_eval_records_the_episode_it_plays(tmp_path):
+    run_dir = tmp_path / "s"
+    assert cli("--target", "s", "--subtasks", "none", "--threads", "1", "--steps", "30",
+               "--run-dir", str(run_dir)).returncode == 0
+    movie, table = tmp_path / "s.webp", tmp_path / "s.csv"
+    result = cli("--eval", str(run_dir / "checkpoint.pt"), "--episodes", "1", "--seed", "4",
+                 "--record", str(movie), "--out", str(table))
+    assert result.returncode == 0, result.stderr
+    from PIL import Image
+    length = float(next(csv.DictReader(open(table)))["length_mean"])
+    with Image.open(movie) as image:
+        assert image.format == "WEBP" and image.size == (160, 120 + msc.RECORD_CAPTION)
+        assert image.n_frames == length and 1 <= length <= 2100 // msc.FRAME_SKIP
+        first = np.asarray(image.convert("L"))[:120].astype(float)
+    game = msc.DoomTask("s", 4)                # the same seed plays the same first screen
+    game.reset()
+    assert np.abs(first - game.screen).mean() < 8    # lossy WebP, but the same picture
+    game.close()
+    again = cli("--eval", str(run_dir / "checkpoint.pt"), "--record", str(movie), "--out", str(tmp_path / "x.csv"))
+    assert again.returncode == 2 and "exists" in again.stderr and not (tmp_path / "x.csv").exists()
 
 
 def test_benchmark_prints_a_parseable_line():
