@@ -47,8 +47,11 @@ BETA = 0.01             # entropy regularisation strength, eq. (2)
 N_THREADS = 16
 T_MAX = 20              # agent steps per rollout
 FRAME_SKIP = 4          # m: game frames (tics) per agent step
-LR_LOW, LR_HIGH = 1e-4, 1e-2   # LogUniform range of the initial learning rates (3.4)
+LR_LOW, LR_HIGH = 1e-4, 1e-2   # LogUniform range of the initial learning rates (3.4), drawn with --lr-sample
+LR_PERCEPTION = 1e-3           # default initial eta^p, chosen by measurement (README, Deviations)
+LR_HEADS = 1e-2                # default initial eta_i^d of every decision network, likewise
 LR_FINAL = 1e-4                # every rate is annealed linearly to this (3.4)
+MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1); --map-rewards drops it
 
 FRAME_STACK = 4                # input: the last four frames (3.3)
 HEIGHT = WIDTH = 40            # 160x120 grey screen subsampled by (3, 4)
@@ -71,7 +74,7 @@ RECORD_MAX_STEPS = 3000        # --record keeps at most this many agent steps (a
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: about 2.6 kB per 160x120 frame
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
-CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items"]
+CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
 
 # What a dying or dead engine raises; the worker restarts its game on any of these.
@@ -121,13 +124,15 @@ TASKS = {
                    maps=tuple(f"MAP{i:02d}" for i in range(1, 9)), n_actions=6, reward_scale=1.0,
                    measures=("health", "kills", "items")),
     "c": dict(title="Collect Medkits", cfg="c.cfg", wad="health_gathering.wad",
-              maps=("MAP01",), n_actions=3, reward_scale=0.01, measures=("health",)),
+              maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+              measures=("health", "medkits")),
     "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", wad="health_gathering_supreme.wad",
-               maps=("MAP01",), n_actions=3, reward_scale=0.01, measures=("health",)),
+               maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+               measures=("health", "medkits")),
     "s": dict(title="Shoot", cfg="s.cfg", wad="basic.wad",
               maps=("MAP01",), n_actions=6, reward_scale=0.01, measures=("kills",)),
 }
-MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}
+MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # medkits: DoomTask counts
 
 
 def wad_path(task):
@@ -144,10 +149,13 @@ def preprocess(screen):
 
 
 class DoomTask:
-    """One ViZDoom game playing one task; an agent step repeats the action for m tics."""
+    """One ViZDoom game playing one task; an agent step repeats the action for m tics.
 
-    def __init__(self, task, seed):
-        self.spec = TASKS[task]
+    medkit_bonus: raw reward added whenever health rises (a medkit picked); the map's own reward when 0.
+    """
+
+    def __init__(self, task, seed, medkit_bonus=0):
+        self.spec, self.medkit_bonus = TASKS[task], medkit_bonus
         self.rng = np.random.default_rng(seed)
         game = vizdoom.DoomGame()
         game.load_config(os.path.join(SCENARIOS, self.spec["cfg"]))
@@ -160,7 +168,9 @@ class DoomTask:
         game.init()
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
-        self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m]) for m in self.spec["measures"]}
+        self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
+                          for m in self.spec["measures"] if m in MEASURE_VARIABLES}
+        self.counts_medkits = "medkits" in self.spec["measures"]
 
     def reset(self):
         """Start an episode (on a randomly chosen map name, for random starts) and return its first frame."""
@@ -169,19 +179,29 @@ class DoomTask:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
         self.game.new_episode()
         self.screen = self.game.get_state().screen_buffer
+        self.medkits, self.health = 0, self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
         return preprocess(self.screen)
 
     def step(self, action):
         """Play one agent step: (reward, done, next frame or None when done)."""
         reward = self.game.make_action(self.buttons[action], FRAME_SKIP)
+        if self.counts_medkits:
+            health = self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
+            if health > self.health:             # only a medkit raises health on these maps
+                self.medkits += 1
+                reward += self.medkit_bonus
+            self.health = health
         if self.game.is_episode_finished():
             return reward, True, None
         self.screen = self.game.get_state().screen_buffer   # the full screen, kept for --record
         return reward, False, preprocess(self.screen)
 
     def measures(self):
-        """The task's measures at this moment (health, kills, items where they apply)."""
-        return {m: self.game.get_game_variable(v) for m, v in self.variables.items()}
+        """The task's measures at this moment (health, kills, items, medkits picked, where they apply)."""
+        measures = {m: self.game.get_game_variable(v) for m, v in self.variables.items()}
+        if self.counts_medkits:
+            measures["medkits"] = self.medkits
+        return measures
 
     def close(self):
         self.game.close()
@@ -203,18 +223,34 @@ class MasterSlaveNet(nn.Module):
         self.lstm = nn.LSTM(CONV_CHANNELS * side * side, LSTM_SIZE)
         # One decision network per task: policy logits over its own actions, then the value.
         self.heads = nn.ModuleDict({t: nn.Linear(LSTM_SIZE, n + 1) for t, n in action_sizes.items()})
-        with torch.no_grad():
-            for head in self.heads.values():
-                head.weight[:-1].mul_(0.01)   # near-uniform initial policy
-                head.bias.zero_()
+        self.initialise()
+
+    @torch.no_grad()
+    def initialise(self):
+        """Orthogonal weights, zero biases (README, Deviations): features keep their spread through the layers."""
+        for conv in self.convs:
+            nn.init.orthogonal_(conv.weight, gain=math.sqrt(2))
+            conv.bias.zero_()
+        for weight in (self.lstm.weight_ih_l0, self.lstm.weight_hh_l0):
+            for gate in weight.split(LSTM_SIZE):           # input, forget, cell and output gates, one by one
+                nn.init.orthogonal_(gate)
+        self.lstm.bias_ih_l0.zero_()
+        self.lstm.bias_hh_l0.zero_()
+        for head in self.heads.values():
+            nn.init.orthogonal_(head.weight[:-1], gain=0.01)  # a near-uniform first policy
+            nn.init.orthogonal_(head.weight[-1:], gain=1.0)   # the value row
+            head.bias.zero_()
 
     def perception(self):
         return list(self.convs.parameters()) + list(self.lstm.parameters())
 
     def cnn(self, frames):
         """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
+        x = frames.float()
+        # Each frame to zero mean and unit variance (README, Deviations); a flat frame stays flat.
+        x = (x - x.mean((2, 3), keepdim=True)) / x.std((2, 3), keepdim=True).clamp_(min=1.0)
         # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
-        x = frames.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = F.elu(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
         return x.flatten(1)
@@ -652,9 +688,15 @@ def run_workers(run, phase="train", on_tick=None):
             w.join()
 
 
-def train(config, make_env=DoomTask, resume_state=None, quiet=False):
+def training_games(config):
+    """The run's games: DoomTask paying each task's medkit bonus of config (none for runs made before it)."""
+    bonus = config.get("medkit_bonus", {})
+    return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
+
+
+def train(config, make_env=None, resume_state=None, quiet=False):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters."""
-    run = new_run(config, make_env, resume_state)
+    run = new_run(config, make_env or training_games(config), resume_state)
     csv_path = os.path.join(run.dir, "episodes.csv")
     new_file = not os.path.exists(csv_path)
     csv_file = open(csv_path, "a", newline="")
@@ -862,13 +904,14 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
 # ---------------------------------------------------------------------------
 # Throughput: --benchmark
 # ---------------------------------------------------------------------------
-def benchmark(config, seconds, make_env=DoomTask):
+def benchmark(config, seconds, make_env=None):
     """Agent steps/s of env alone, env + forward, training with 1 thread and with all; time shares."""
     results, shares = {}, {}
     phases = [("env", "env", config["thread_tasks"]), ("act", "act", config["thread_tasks"]),
               ("train1", "train", config["thread_tasks"][:1]), ("train", "train", config["thread_tasks"])]
     for name, phase, threads in phases:
-        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}), make_env, threads=threads)
+        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
+                      make_env or training_games(config), threads=threads)
         window = {}
 
         def on_tick():
@@ -942,8 +985,12 @@ def parse_args(argv):
     parser.add_argument("--seed", type=int, help="seed of the sampled learning rates, weights and games (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
-    parser.add_argument("--lr-perception", type=positive_float, help="fix eta^p instead of sampling it")
-    parser.add_argument("--lr-heads", type=positive_float, help="fix every eta_i^d instead of sampling")
+    parser.add_argument("--lr-perception", type=positive_float, help=f"initial eta^p (default {LR_PERCEPTION:g})")
+    parser.add_argument("--lr-heads", type=positive_float, help=f"initial eta_i^d of every head (default {LR_HEADS:g})")
+    parser.add_argument("--lr-sample", action="store_true", help="the paper's rates: draw each one not given from "
+                                                                 f"LogUniform({LR_LOW:g}, {LR_HIGH:g}) with the seed")
+    parser.add_argument("--map-rewards", action="store_true", help="c and cn: the map's reward only, "
+                                                                   "without the medkit bonus")
     parser.add_argument("--eval", nargs="+", metavar="CHECKPOINT", help="play trained agents (Table 1)")
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per agent for --eval")
     parser.add_argument("--plot", nargs="+", metavar="RUN_DIR", help="draw learning curves (Figures 4-6)")
@@ -1004,14 +1051,15 @@ def make_config(args):
     steps = args.steps or DEFAULT_STEPS
     tasks = [target] + subtasks
     rng = np.random.default_rng(seed)
-    lr_p = args.lr_perception or log_uniform(rng)
-    lr_heads = {t: args.lr_heads or log_uniform(rng) for t in tasks}
+    lr_p = args.lr_perception or (log_uniform(rng) if args.lr_sample else LR_PERCEPTION)
+    lr_heads = {t: args.lr_heads or (log_uniform(rng) if args.lr_sample else LR_HEADS) for t in tasks}
     threads = assign_threads(target, subtasks, n_threads)
     run_dir = args.run_dir or os.path.join(
         "runs", f"{target}+{'+'.join(subtasks) or 'none'}-{time.strftime('%Y%m%d-%H%M%S')}")
     return dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
                 thresholds=thresholds(target, threads, steps), thread_tasks=threads,
-                lr_perception=lr_p, lr_heads=lr_heads, run_dir=run_dir, resumes=0,
+                lr_perception=lr_p, lr_heads=lr_heads, lr_sample=args.lr_sample, run_dir=run_dir, resumes=0,
+                medkit_bonus={t: 0 if args.map_rewards else TASKS[t].get("medkit_bonus", 0) for t in tasks},
                 gamma=GAMMA, rmsprop_alpha=RMS_ALPHA, rmsprop_eps=RMS_EPS, beta=BETA, t_max=T_MAX,
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
                 reward_scale={t: TASKS[t]["reward_scale"] for t in tasks})
@@ -1024,12 +1072,18 @@ def resume_config(args):
     if args.target is not None and args.target != config["target"] or args.subtasks is not None and \
             parse_tasks(args.target or config["target"], args.subtasks, config["threads"]) != config["subtasks"]:
         fail(f"{args.resume} trains {'+'.join(config['tasks'])}; --resume continues it with the same tasks")
-    for option in ("threads", "seed", "lr_perception", "lr_heads", "run_dir"):
-        if getattr(args, option) is not None:
+    for option in ("threads", "seed", "lr_perception", "lr_heads", "lr_sample", "map_rewards", "run_dir"):
+        if getattr(args, option) not in (None, False):
             fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
     if args.steps is not None:                               # --steps may extend a finished run
         config["steps"] = args.steps
         config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
+    csv_path = os.path.join(args.resume, "episodes.csv")
+    if os.path.isfile(csv_path):
+        with open(csv_path, newline="") as f:
+            header = next(csv.reader(f), CSV_FIELDS)
+        if header != CSV_FIELDS:
+            fail(f"{csv_path} has the columns of an older msc_a3c.py ({','.join(header)}); start a new run")
     config["resumes"] = config.get("resumes", 0) + 1
     config["run_dir"] = args.resume
     return config, state

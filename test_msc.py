@@ -146,6 +146,47 @@ def test_log_uniform_rates():
     assert abs(logs.mean() + 3) < 0.03 and abs(logs.std() - 2 / math.sqrt(12)) < 0.03
 
 
+def test_default_rates_are_fixed_and_lr_sample_draws_the_papers(tmp_path):
+    base = ["--target", "cn", "--subtasks", "c", "--seed", "7"]
+    config = msc.make_config(msc.parse_args(base))
+    assert config["lr_perception"] == 1e-3 and config["lr_heads"] == {"cn": 1e-2, "c": 1e-2}
+    sampled = msc.make_config(msc.parse_args(base + ["--lr-sample"]))
+    rng = np.random.default_rng(7)                   # eta^p first, then each head in task order
+    draws = [10 ** rng.uniform(-4, -2) for _ in range(3)]
+    assert [sampled["lr_perception"], sampled["lr_heads"]["cn"], sampled["lr_heads"]["c"]] == pytest.approx(draws)
+    assert config["medkit_bonus"] == {"cn": 100, "c": 100}
+    assert msc.make_config(msc.parse_args(base + ["--map-rewards"]))["medkit_bonus"] == {"cn": 0, "c": 0}
+
+
+def test_initial_weights_are_orthogonal_with_zero_biases():
+    torch.manual_seed(3)
+    net = msc.MasterSlaveNet({"c": 3, "s": 6})
+    for conv in net.convs:                           # 32 rows of 36 or 288 inputs: orthonormal rows, gain sqrt 2
+        w = conv.weight.detach().flatten(1)
+        assert torch.allclose(w @ w.T, 2 * torch.eye(32), atol=1e-4) and not conv.bias.any()
+    for weight in (net.lstm.weight_ih_l0, net.lstm.weight_hh_l0):
+        for gate in weight.detach().split(msc.LSTM_SIZE):
+            assert torch.allclose(gate @ gate.T, torch.eye(msc.LSTM_SIZE), atol=1e-4)
+    assert not net.lstm.bias_ih_l0.any() and not net.lstm.bias_hh_l0.any()
+    for n, head in (("c", net.heads["c"]), ("s", net.heads["s"])):
+        w = head.weight.detach()
+        assert torch.allclose(w[:-1] @ w[:-1].T, 1e-4 * torch.eye(msc.TASKS[n]["n_actions"]), atol=1e-8)
+        assert float(w[-1].norm()) == pytest.approx(1.0, abs=1e-5) and not head.bias.any()
+
+
+def test_cnn_sees_each_frame_after_its_brightness_and_contrast_are_removed():
+    torch.manual_seed(0)
+    net = msc.MasterSlaveNet({"s": 6})
+    frames = torch.randint(0, 100, (2, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH))
+    brighter = frames * 2 + 40                       # each frame x -> 2x + 40, still within 0..255
+    with torch.no_grad():
+        a, b = net.cnn(frames.to(torch.uint8)), net.cnn(brighter.to(torch.uint8))
+    assert torch.allclose(a, b, atol=1e-5) and a.std() > 0.05
+    flat = torch.full((1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), 77, dtype=torch.uint8)
+    with torch.no_grad():                            # a flat frame becomes all zeros: the network's biases only
+        assert torch.allclose(net.cnn(flat), net.cnn(torch.zeros_like(flat)))
+
+
 def test_assign_threads_and_thresholds():
     threads = msc.assign_threads("battle", ["c", "cn", "s"], 16)
     assert len(threads) == 16
@@ -701,6 +742,30 @@ def test_battle_scripted_aim_kills_more_than_the_starting_imps_and_timeout():
     game.close()
     assert steps == 10500 // msc.FRAME_SKIP
     assert kills > make_battle.N_IMPS, kills
+
+
+def test_medkit_bonus_pays_each_health_rise_on_top_of_the_maps_reward():
+    game = msc.DoomTask("c", 5, medkit_bonus=100)
+    rng = np.random.default_rng(5)
+    rises = steps = 0
+    while rises < 2 and steps < 3000:                # random play until two medkits are picked
+        game.reset()
+        health, done, in_episode = game.game.get_game_variable(vizdoom.GameVariable.HEALTH), False, 0
+        while not done:
+            reward, done, _ = game.step(int(rng.integers(3)))
+            steps += 1
+            now = game.game.get_game_variable(vizdoom.GameVariable.HEALTH)
+            rose = int(now > health)
+            in_episode += rose
+            if not done:                             # the map pays +1 a tic alive: 4 a step
+                assert reward == 4 + 100 * rose, (reward, rose)
+            else:                                    # up to 4 tics alive, then -100 for dying
+                assert -100 <= reward - 100 * rose <= 4, (reward, rose)
+            health = now
+        assert game.measures()["medkits"] == in_episode
+        rises += in_episode
+    game.close()
+    assert rises >= 2
 
 
 def test_task_cfgs_match_the_task_table():
