@@ -54,7 +54,8 @@ LR_FINAL = 1e-4                # every rate is annealed linearly to this (3.4)
 MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1); --map-rewards drops it
 
 FRAME_STACK = 4                # input: the last four frames (3.3)
-HEIGHT = WIDTH = 40            # 160x120 grey screen subsampled by (3, 4)
+SCREEN_H, SCREEN_W = 120, 160  # ViZDoom's smallest screen, in grey
+HEIGHT = WIDTH = 40            # the network's input: the screen averaged over 3x4 blocks
 CONV_CHANNELS = 32
 LSTM_SIZE = 256
 GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice; see README)
@@ -144,8 +145,11 @@ def wad_path(task):
 
 
 def preprocess(screen):
-    """A 120x160 grey screen to the network's 40x40 input, by striding (no copy until stacked)."""
-    return screen[::3, ::4]
+    """A 120x160 grey screen to the network's 40x40 input: the mean of each 3x4 block (README, Deviations)."""
+    rows = screen.reshape(HEIGHT, 3, SCREEN_W).astype(np.uint16)
+    rows = rows[:, 0] + rows[:, 1] + rows[:, 2]            # explicit sums: 17 us a frame, .mean() takes 100
+    cols = rows.reshape(HEIGHT, WIDTH, 4)
+    return ((cols[..., 0] + cols[..., 1] + cols[..., 2] + cols[..., 3]) // 12).astype(np.uint8)
 
 
 class DoomTask:

@@ -158,6 +158,17 @@ def test_default_rates_are_fixed_and_lr_sample_draws_the_papers(tmp_path):
     assert msc.make_config(msc.parse_args(base + ["--map-rewards"]))["medkit_bonus"] == {"cn": 0, "c": 0}
 
 
+def test_preprocess_averages_each_3x4_block():
+    screen = np.zeros((120, 160), np.uint8)
+    screen[0:3, 0:4] = np.arange(12).reshape(3, 4)   # mean 5.5, floored
+    screen[3:6, 4:8] = 255
+    screen[119, 159] = 240                           # one bright pixel of its block: 240 / 12
+    frame = msc.preprocess(screen)
+    assert frame.shape == (40, 40) and frame.dtype == np.uint8
+    assert frame[0, 0] == 5 and frame[1, 1] == 255 and frame[39, 39] == 20
+    assert int(frame.astype(int).sum()) == 5 + 255 + 20
+
+
 def test_initial_weights_are_orthogonal_with_zero_biases():
     torch.manual_seed(3)
     net = msc.MasterSlaveNet({"c": 3, "s": 6})
