@@ -18,6 +18,7 @@ import argparse
 import collections
 import csv
 import ctypes
+import functools
 import glob
 import json
 import math
@@ -324,6 +325,95 @@ class SharedRMSProp:
             theta.addcdiv_(d, g.add(self.eps).sqrt_(), value=-lr)       # eq. (6)
 
 
+def anneal(initial, counter, threshold, final=LR_FINAL):
+    """Section 3.4: a rate annealed linearly from `initial` to `final` as counter goes 0 -> threshold."""
+    progress = min(max(counter / threshold, 0.0), 1.0)
+    return initial + (final - initial) * progress
+
+
+def log_uniform(rng, low=LR_LOW, high=LR_HIGH):
+    """Section 3.4: an initial learning rate from LogUniform(low, high)."""
+    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
+
+
+def assign_threads(target, subtasks, n_threads):
+    """Section 3.4: the master gets half the threads, the slaves share the rest as evenly as possible."""
+    if not subtasks:
+        return [target] * n_threads
+    n_master = min((n_threads + 1) // 2, n_threads - len(subtasks))
+    rest = n_threads - n_master
+    return [target] * n_master + [subtasks[j % len(subtasks)] for j in range(rest)]
+
+
+def thresholds(target, threads, master_steps):
+    """Threshold_i of Algorithm 1: the master's is --steps; a slave's scales with its share of threads."""
+    n_master = threads.count(target)
+    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
+
+
+# ---------------------------------------------------------------------------
+# Algorithm 1: Master-Slave Curriculum Learning (one actor-learner thread)
+# ---------------------------------------------------------------------------
+def actor_learner(run, thread_id, task, game, generator):
+    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i."""
+    local = MasterSlaveNet({task: TASKS[task]["n_actions"]})              # thread-specific theta^p', theta_i^d'
+    local_flat = parameter_groups(local)
+    local_params = local.perception() + list(local.heads[task].parameters())
+    frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
+    actions = np.zeros(T_MAX, dtype=np.int64)
+    rewards = np.zeros(T_MAX, dtype=np.float32)
+    frames[0], state = game.reset(), zero_state()    # a new episode's stack repeats its first frame
+    episode_reward, episode_length = 0.0, 0
+    while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
+        with run.slots:                                               # this thread's turn (see RolloutSlots)
+            local_flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
+            local_flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
+            start_state, done, n = state, False, 0                    # t_start = t
+            while not done and n < T_MAX and not run.stop.is_set():   # until terminal s_t or t - t_start == t_max
+                with torch.no_grad():                                 # a_t from pi(a_t | s_t; theta^p', theta_i^d')
+                    actions[n], state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
+                reward, done, frame = game.step(actions[n])           # r_t and s_t+1
+                rewards[n] = reward * TASKS[task]["reward_scale"]
+                episode_reward += reward
+                n += 1                                                # t <- t + 1
+                if not done:
+                    frames[n, :-1], frames[n, -1] = frames[n - 1, 1:], frame
+            if n == 0:                                                # stopped before the first step
+                break
+            with run.lock:
+                run.counters["T"] += n                                # T <- T + 1 for each step
+                run.counters[task] += n                               # T_i <- T_i + 1 likewise
+                T, T_i = run.counters["T"], run.counters[task]
+            episode_length += n
+            # Recompute the rollout with gradients: the CNN on all frames at once, the LSTM unrolled from
+            # the state saved at t_start. Same theta' throughout, so the same gradient as keeping the acting
+            # graph. A non-terminal s_t rides along for R.
+            m = n if done else n + 1
+            logits, values = local.decide(local.perceive_rollout(torch.from_numpy(frames[:m]), start_state), task)
+            R = 0.0 if done else values[n].item()                     # R = 0 for terminal s_t, else V(s_t)
+            returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # the backward loop R <- r_i + gamma R
+            loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
+            grads = checked_gradient(run, thread_id, task, torch.autograd.grad(loss, local_params))  # d theta
+            if grads is not None:
+                d_perception, d_head = grads.split([local_flat["perception"].numel(), local_flat[task].numel()])
+                eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
+                eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
+                run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
+                run.optimizers[task].step([d_head], eta_i)                 # and of theta_i^d
+        if done:
+            run.log_episode(task, thread_id, episode_reward, episode_length, game.measures())
+            frames[0], state = game.reset(), zero_state()
+            episode_reward, episode_length = 0.0, 0
+        else:
+            frames[0] = frames[n]
+
+
+# ---------------------------------------------------------------------------
+# The run's machinery: threads, games, faults and signals
+# ---------------------------------------------------------------------------
+# None of this is in the paper. Each piece says why it is needed to run Algorithm 1 for hours on any
+# machine: 16 threads on few cores, engines that may die, and Ctrl-C.
+
 class RolloutSlots:
     """At most n actor-learners run a rollout at once; the others wait their turn, first come first served."""
 
@@ -356,35 +446,14 @@ def batch_scheduling():
         pass
 
 
-def anneal(initial, counter, threshold, final=LR_FINAL):
-    """Section 3.4: a rate annealed linearly from `initial` to `final` as counter goes 0 -> threshold."""
-    progress = min(max(counter / threshold, 0.0), 1.0)
-    return initial + (final - initial) * progress
+def limit_malloc_arenas(n=MALLOC_ARENAS):
+    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
+    try:
+        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
+    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
+        pass
 
 
-def log_uniform(rng, low=LR_LOW, high=LR_HIGH):
-    """Section 3.4: an initial learning rate from LogUniform(low, high)."""
-    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
-
-
-def assign_threads(target, subtasks, n_threads):
-    """Section 3.4: the master gets half the threads, the slaves share the rest as evenly as possible."""
-    if not subtasks:
-        return [target] * n_threads
-    n_master = min((n_threads + 1) // 2, n_threads - len(subtasks))
-    rest = n_threads - n_master
-    return [target] * n_master + [subtasks[j % len(subtasks)] for j in range(rest)]
-
-
-def thresholds(target, threads, master_steps):
-    """Threshold_i of Algorithm 1: the master's is --steps; a slave's scales with its share of threads."""
-    n_master = threads.count(target)
-    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
-
-
-# ---------------------------------------------------------------------------
-# Algorithm 1: Master-Slave Curriculum Learning (one worker thread)
-# ---------------------------------------------------------------------------
 def start_game(run, task, seed):
     """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
     for attempt in range(1, MAX_GAME_STARTS + 1):
@@ -394,6 +463,70 @@ def start_game(run, task, seed):
             if attempt == MAX_GAME_STARTS or run.stop.is_set():
                 raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
             time.sleep(0.5)
+
+
+def close_quietly(env):
+    """Close a game whose engine may already be dead."""
+    try:
+        env.close()
+    except ENGINE_ERRORS:
+        pass
+
+
+def worker(run, thread_id, task, loop=None):
+    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's).
+
+    A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
+    progress is dropped); any other error is recorded and stops the whole run.
+    """
+    torch.set_num_threads(1)
+    batch_scheduling()
+    seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
+    generator = torch.Generator().manual_seed(seed)
+    if thread_id in run.rng_states:                 # --resume: the action sampling goes on where it was
+        generator.set_state(run.rng_states[thread_id])
+    run.generators[thread_id] = generator
+    game = None
+    try:
+        game = start_game(run, task, seed)
+        with run.lock:
+            run.ready += 1
+        while True:
+            try:
+                return (loop or actor_learner)(run, thread_id, task, game, generator)
+            except ENGINE_ERRORS as error:
+                if run.stop.is_set():               # stopping: a terminal's Ctrl-C reaches the engines too
+                    return
+                close_quietly(game)
+                with run.lock:
+                    run.restarts[task] += 1
+                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+                      file=sys.stderr, flush=True)
+                game = start_game(run, task, seed + 7919 * run.restarts[task])
+    except BaseException as error:                                    # noqa: BLE001 - reported by main
+        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
+        run.stop.set()
+    finally:
+        if game is not None:
+            close_quietly(game)
+
+
+def checked_gradient(run, thread_id, task, grads):
+    """The rollout's gradient as one vector, scaled to a global norm of at most GRAD_CLIP; None if not finite.
+
+    A non-finite gradient is never applied and is counted; MAX_BAD_UPDATES in a row in a thread stop the run.
+    """
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    norm = flat.norm().item()
+    if math.isfinite(norm):
+        run.bad_in_a_row[thread_id] = 0
+        return flat.mul_(GRAD_CLIP / norm) if norm > GRAD_CLIP else flat
+    run.bad_in_a_row[thread_id] += 1
+    with run.lock:
+        run.bad_updates[task] += 1
+    if run.bad_in_a_row[thread_id] >= MAX_BAD_UPDATES:
+        raise FloatingPointError(f"{run.bad_in_a_row[thread_id]} non-finite gradients in a row")
+    return None
 
 
 def kill_engines():
@@ -420,150 +553,6 @@ def quit_at_once(signum, _frame):
     """Leave now, killing the engines: a second Ctrl-C, or any signal once the run's checkpoint is written."""
     kill_engines()
     os._exit(128 + signum)
-
-
-def close_quietly(env):
-    try:
-        env.close()
-    except ENGINE_ERRORS:
-        pass
-
-
-def worker(run, thread_id, task, phase="train"):
-    """A worker thread: run the actor-learner; any error is recorded and stops the whole run."""
-    try:
-        actor_learner(run, thread_id, task, phase)
-    except BaseException as error:                                    # noqa: BLE001 - reported by main
-        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
-        run.stop.set()
-
-
-def actor_learner(run, thread_id, task, phase):
-    """One asynchronous actor-learner of Algorithm 1 playing `task` until T_i passes Threshold_i.
-
-    phase "env" steps the game with random actions and "act" adds the policy's forward pass;
-    both learn nothing and exist for --benchmark.
-    """
-    torch.set_num_threads(1)
-    batch_scheduling()
-    seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
-    generator = torch.Generator().manual_seed(seed)
-    if thread_id in run.rng_states:
-        generator.set_state(run.rng_states[thread_id])
-    run.generators[thread_id] = generator
-    env = start_game(run, task, seed)
-    with run.lock:
-        run.ready += 1
-    local = MasterSlaveNet({task: TASKS[task]["n_actions"]})              # thread-specific theta'
-    local_flat = parameter_groups(local)
-    local_params = local.perception() + list(local.heads[task].parameters())
-    sizes = [local_flat["perception"].numel(), local_flat[task].numel()]
-    shared, scale, n_actions = run.shared, TASKS[task]["reward_scale"], TASKS[task]["n_actions"]
-    frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
-    actions = np.zeros(T_MAX, dtype=np.int64)
-    rewards = np.zeros(T_MAX, dtype=np.float32)
-    timer = run.timers[thread_id]
-    clock = time.perf_counter
-
-    def new_episode():
-        frames[0] = env.reset()                # a new episode's stack repeats its first frame
-        return zero_state(), 0.0, 0
-
-    def restart(error):
-        """The game died: close it, start a new one, and begin a fresh episode (the rollout is dropped)."""
-        nonlocal env
-        close_quietly(env)
-        with run.lock:
-            run.restarts[task] += 1
-        print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
-              file=sys.stderr, flush=True)
-        env = start_game(run, task, seed + 7919 * run.restarts[task])
-        return new_episode()
-
-    state, episode_reward, episode_length = new_episode()
-    bad_in_a_row = 0
-    try:
-        while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
-            t0 = clock()
-            with run.slots:                                           # this thread's turn to run a rollout
-                timer["wait"] += clock() - t0
-                local_flat["perception"].copy_(shared["perception"])  # synchronise theta^p' = theta^p
-                local_flat[task].copy_(shared[task])                  # and theta_i^d' = theta_i^d
-                start_state, done, n = state, False, 0
-                try:
-                    while not done and n < T_MAX and not run.stop.is_set():   # "until terminal s_t or t - t_start == t_max"
-                        t0 = clock()
-                        if phase == "env":
-                            action = int(torch.randint(n_actions, (1,), generator=generator))
-                        else:
-                            with torch.no_grad():
-                                action, state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
-                        t1 = clock()
-                        reward, done, frame = env.step(action)        # a_t, then r_t and s_t+1
-                        timer["forward"] += t1 - t0
-                        timer["env"] += clock() - t1
-                        actions[n], rewards[n] = action, reward * scale
-                        episode_reward += reward
-                        n += 1
-                        if not done:
-                            frames[n, :-1] = frames[n - 1, 1:]
-                            frames[n, -1] = frame
-                except ENGINE_ERRORS as error:
-                    if run.stop.is_set():    # stopping: a terminal's Ctrl-C reaches the engines too
-                        break
-                    state, episode_reward, episode_length = restart(error)
-                    continue
-                if n == 0:                                            # stopped before the first step
-                    break
-                with run.lock:
-                    run.counters["T"] += n                            # Algorithm 1: T <- T + 1 per step
-                    run.counters[task] += n                           # and T_i <- T_i + 1
-                    T, T_i = run.counters["T"], run.counters[task]
-                episode_length += n
-                if phase == "train":
-                    t0 = clock()
-                    # Recompute the rollout with gradients: the CNN on all frames at once, the LSTM
-                    # unrolled from the state saved at t_start. Same theta' throughout, so the same
-                    # gradient as keeping the acting graph. A non-terminal s_t rides along for R.
-                    m = n if done else n + 1
-                    logits, values = local.decide(local.perceive_rollout(torch.from_numpy(frames[:m]), start_state), task)
-                    bootstrap = 0.0 if done else values[n].item()     # R = 0 for terminal s_t, else V(s_t)
-                    returns = torch.from_numpy(n_step_returns(rewards[:n], bootstrap))
-                    logits, values = logits[:n], values[:n]
-                    loss = a3c_loss(logits, values, torch.from_numpy(actions[:n]), returns)
-                    grads = torch.autograd.grad(loss, local_params)
-                    flat = torch.cat([g.reshape(-1) for g in grads])
-                    norm = flat.norm().item()
-                    t1 = clock()
-                    if math.isfinite(norm):
-                        bad_in_a_row = 0
-                        if norm > GRAD_CLIP:
-                            flat.mul_(GRAD_CLIP / norm)
-                        d_perception, d_head = flat.split(sizes)
-                        eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
-                        eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
-                        run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
-                        run.optimizers[task].step([d_head], eta_i)                 # and of theta_i^d
-                    else:                                             # never applied; too many in a row stops the run
-                        bad_in_a_row += 1
-                        with run.lock:
-                            run.bad_updates[task] += 1
-                        if bad_in_a_row >= MAX_BAD_UPDATES:
-                            raise FloatingPointError(f"{bad_in_a_row} non-finite gradients in a row")
-                    timer["backward"] += t1 - t0
-                    timer["update"] += clock() - t1
-            if done:
-                try:
-                    run.log_episode(task, thread_id, episode_reward, episode_length, env.measures())
-                    state, episode_reward, episode_length = new_episode()
-                except ENGINE_ERRORS as error:
-                    if run.stop.is_set():
-                        break
-                    state, episode_reward, episode_length = restart(error)
-            else:
-                frames[0] = frames[n]
-    finally:
-        close_quietly(env)
 
 
 # ---------------------------------------------------------------------------
@@ -659,25 +648,17 @@ def new_run(config, make_env, resume_state=None, threads=None):
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
         slots=RolloutSlots(CORES + ROLLOUT_SLOTS_OVER_CORES),
-        rng_states=rng_states, generators={},
-        timers=[collections.defaultdict(float) for _ in threads], ready=0,
+        rng_states=rng_states, generators={}, ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
-        bad_updates=collections.Counter(), restarts=collections.Counter(), log_episode=lambda *a: None,
+        bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(), restarts=collections.Counter(),
+        log_episode=lambda *a: None,
         started=time.time())
 
 
-def limit_malloc_arenas(n=MALLOC_ARENAS):
-    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
-    try:
-        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
-    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
-        pass
-
-
-def run_workers(run, phase="train", on_tick=None):
+def run_workers(run, on_tick=None, loop=None):
     """Start one worker per thread, call on_tick about every 0.25 s, and return when all have stopped."""
     limit_malloc_arenas()
-    workers = [threading.Thread(target=worker, args=(run, i, task, phase), daemon=True, name=f"worker-{i}-{task}")
+    workers = [threading.Thread(target=worker, args=(run, i, task, loop), daemon=True, name=f"worker-{i}-{task}")
                for i, task in enumerate(run.threads)]
     for w in workers:
         w.start()
@@ -749,7 +730,7 @@ def train(config, make_env=None, resume_state=None, quiet=False):
     start_counters = dict(run.counters)
     try:
         try:
-            run_workers(run, "train", on_tick)
+            run_workers(run, on_tick)
         finally:
             path = save_checkpoint(run)
             csv_file.close()
@@ -908,14 +889,78 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
 # ---------------------------------------------------------------------------
 # Throughput: --benchmark
 # ---------------------------------------------------------------------------
+def play(run, thread_id, task, game, generator, policy):
+    """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True)."""
+    net = MasterSlaveNet({task: TASKS[task]["n_actions"]})
+    frames = np.zeros((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
+    frames[0], state = game.reset(), zero_state()
+    while not run.stop.is_set():
+        with run.slots:
+            n, done = 0, False
+            while not done and n < T_MAX:
+                if policy:
+                    with torch.no_grad():
+                        action, state = act(net, torch.from_numpy(frames), state, task, generator)
+                else:
+                    action = int(torch.randint(TASKS[task]["n_actions"], (1,), generator=generator))
+                _, done, frame = game.step(action)
+                n += 1
+                if not done:
+                    frames[0, :-1], frames[0, -1] = frames[0, 1:].copy(), frame
+            with run.lock:
+                run.counters["T"] += n
+        if done:
+            frames[0], state = game.reset(), zero_state()
+
+
+class Timed:
+    """A proxy adding the time spent in obj's methods, or in entering `with obj`, to timers[thread][key]."""
+
+    def __init__(self, obj, key, timers):
+        self.obj, self.key, self.timers = obj, key, timers
+
+    def _add(self, started):
+        self.timers[threading.get_ident()][self.key] += time.perf_counter() - started
+
+    def __getattr__(self, name):
+        method = getattr(self.obj, name)
+        if not callable(method):
+            return method
+
+        def timed(*args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                self._add(started)
+        return timed
+
+    def __enter__(self):
+        started = time.perf_counter()
+        self.obj.__enter__()
+        self._add(started)
+
+    def __exit__(self, *exc):
+        return self.obj.__exit__(*exc)
+
+
 def benchmark(config, seconds, make_env=None):
-    """Agent steps/s of env alone, env + forward, training with 1 thread and with all; time shares."""
+    """Agent steps/s of env alone, env + forward, training with 1 thread and with all; time shares.
+
+    The shares are measured from outside the loop: waiting for a rollout slot, in the game, in the two
+    RMSProp steps, and the rest (forward and backward passes).
+    """
     results, shares = {}, {}
-    phases = [("env", "env", config["thread_tasks"]), ("act", "act", config["thread_tasks"]),
-              ("train1", "train", config["thread_tasks"][:1]), ("train", "train", config["thread_tasks"])]
-    for name, phase, threads in phases:
+    games = make_env or training_games(config)
+    phases = [("env", functools.partial(play, policy=False), config["thread_tasks"]),
+              ("act", functools.partial(play, policy=True), config["thread_tasks"]),
+              ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
+    for name, loop, threads in phases:
+        timers = collections.defaultdict(lambda: collections.defaultdict(float))
         run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
-                      make_env or training_games(config), threads=threads)
+                      lambda task, seed: Timed(games(task, seed), "env", timers), threads=threads)
+        run.slots = Timed(run.slots, "wait", timers)
+        run.optimizers = {k: Timed(o, "update", timers) for k, o in run.optimizers.items()}
         window = {}
 
         def on_tick():
@@ -923,18 +968,19 @@ def benchmark(config, seconds, make_env=None):
             if "start" not in window and run.ready == len(threads):
                 time.sleep(1.0)                          # let every game settle before measuring
                 window.update(start=time.time(), T=run.counters["T"],
-                              timers=[dict(t) for t in run.timers])
+                              timers={k: dict(t) for k, t in list(timers.items())})
             elif "start" in window and now - window["start"] >= seconds:
-                window.update(end=now, T_end=run.counters["T"], timers_end=[dict(t) for t in run.timers])
+                window.update(end=now, T_end=run.counters["T"], timers_end={k: dict(t) for k, t in list(timers.items())})
                 run.stop.set()
 
-        run_workers(run, phase, on_tick)
+        run_workers(run, on_tick, loop)
         if run.errors:
             raise RuntimeError("; ".join(run.errors))
         wall = window["end"] - window["start"]
         results[name] = (window["T_end"] - window["T"]) / wall
-        shares[name] = {k: np.mean([e.get(k, 0) - b.get(k, 0) for b, e in zip(window["timers"], window["timers_end"])])
-                        / wall for k in ("wait", "env", "forward", "backward", "update")}
+        spent = {k: np.mean([e.get(k, 0) - window["timers"].get(t, {}).get(k, 0)
+                             for t, e in window["timers_end"].items()]) / wall for k in ("wait", "env", "update")}
+        shares[name] = dict(spent, compute=1 - sum(spent.values()))
         print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s {results[name] * FRAME_SKIP:8.0f} "
               f"frames/s | per thread, share of wall time: " +
               " ".join(f"{k} {v:.0%}" for k, v in shares[name].items()), flush=True)
