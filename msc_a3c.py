@@ -253,7 +253,8 @@ class MasterSlaveNet(nn.Module):
         """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
         x = frames.float()
         # Each frame to zero mean and unit variance (README, Deviations); a flat frame stays flat.
-        x = (x - x.mean((2, 3), keepdim=True)) / x.std((2, 3), keepdim=True).clamp_(min=1.0)
+        std, mean = torch.std_mean(x, (2, 3), keepdim=True)
+        x = (x - mean) / std.clamp_(min=1.0)
         # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
         x = x.contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
