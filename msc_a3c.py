@@ -796,8 +796,10 @@ def evaluation_table(paths, episodes, seed, out, record=None):
     if os.path.exists(out):
         fail(f"{out} exists; choose another --out for the evaluation table")
     task = targets.pop()
-    measures = ["reward", "length"] + [m for m in ("kills", "items", "health") if m in TASKS[task]["measures"]]
-    label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "health": "Health"}
+    measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
+                                       if m in TASKS[task]["measures"]]
+    label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "medkits": "Medkits",
+             "health": "Health"}
     rows, screens = [], None if record is None else []
     for path, state in zip(paths, states):
         results = evaluate(state, episodes, seed, record=screens)
@@ -971,7 +973,8 @@ def benchmark(config, seconds, make_env=None):
                 window.update(start=time.time(), T=run.counters["T"],
                               timers={k: dict(t) for k, t in list(timers.items())})
             elif "start" in window and now - window["start"] >= seconds:
-                window.update(end=now, T_end=run.counters["T"], timers_end={k: dict(t) for k, t in list(timers.items())})
+                window.update(end=now, T_end=run.counters["T"],
+                              timers_end={k: dict(t) for k, t in list(timers.items())})
                 run.stop.set()
 
         run_workers(run, on_tick, loop)
