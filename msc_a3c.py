@@ -72,7 +72,7 @@ DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not give
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
-RECORD_MAX_STEPS = 3000        # --record keeps at most this many agent steps (about 6 minutes of play)
+RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: about 2.6 kB per 160x120 frame
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
@@ -839,7 +839,8 @@ def write_recording(screens, path, task):
     step_ms = round(FRAME_SKIP * 1000 / 35)             # Doom runs 35 tics a second: real-time playback
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=step_ms, loop=0, quality=RECORD_QUALITY)
     episodes = len({s[1] for s in screens})
-    print(f"recording: {path} ({len(frames)} agent steps of {episodes} episode{'s' * (episodes > 1)}, "
+    kept = f"the first {RECORD_MAX_STEPS} agent steps" if len(frames) == RECORD_MAX_STEPS else f"{len(frames)} agent steps"
+    print(f"recording: {path} ({kept} of {episodes} episode{'s' * (episodes > 1)}, "
           f"{os.path.getsize(path) / 2 ** 20:.1f} MB)")
 
 
