@@ -74,7 +74,7 @@ CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
 RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
-RECORD_QUALITY = 70            # WebP quality: about 2.6 kB per 160x120 frame
+RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
