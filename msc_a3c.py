@@ -184,7 +184,8 @@ class DoomTask:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
         self.game.new_episode()
         self.screen = self.game.get_state().screen_buffer
-        self.medkits, self.health = 0, self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
+        if self.counts_medkits:
+            self.medkits, self.health = 0, self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
         return preprocess(self.screen)
 
     def step(self, action):
@@ -363,6 +364,7 @@ def actor_learner(run, thread_id, task, game, generator):
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
+    scale = TASKS[task]["reward_scale"]
     frames[0], state = game.reset(), zero_state()    # a new episode's stack repeats its first frame
     episode_reward, episode_length = 0.0, 0
     while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
@@ -374,7 +376,7 @@ def actor_learner(run, thread_id, task, game, generator):
                 with torch.no_grad():                                 # a_t from pi(a_t | s_t; theta^p', theta_i^d')
                     actions[n], state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
                 reward, done, frame = game.step(actions[n])           # r_t and s_t+1
-                rewards[n] = reward * TASKS[task]["reward_scale"]
+                rewards[n] = reward * scale
                 episode_reward += reward
                 n += 1                                                # t <- t + 1
                 if not done:
@@ -1037,7 +1039,8 @@ def parse_args(argv):
     parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=int, help="seed of the sampled learning rates, weights and games (default 1)")
+    parser.add_argument("--seed", type=int, help="seed of the weights, games, action sampling and, with "
+                                                  "--lr-sample, the rates (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
     parser.add_argument("--lr-perception", type=positive_float, help=f"initial eta^p (default {LR_PERCEPTION:g})")
