@@ -1,32 +1,71 @@
 #!/usr/bin/env bash
-# The paper's experiment grid (sections 4.2-4.4) at one step budget and one seed set.
-# Every row trains with the same --steps (the master's agent steps) and the same seeds;
-# an interrupted row is resumed, a finished one is skipped. Logs go beside the runs.
+# The paper's experiments (sections 4.2-4.5): train every row of the grid, evaluate the Battle agents
+# (Table 1), then print the tables and draw Figures 4-6 (results/paper/report.py).
 #
-#   STEPS=200000 SEEDS="1 2" bash experiments.sh          # the full grid
-#   GRID="battle:none battle:c,cn,s" bash experiments.sh   # some rows
+#   bash experiments.sh                                  # the whole grid, as in results/README.md
+#   GRID="battle:c,cn,s:1000000:1" bash experiments.sh   # some rows
+#
+# A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
+# folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
+# A finished row keeps agent.pt (weights only) where it is evaluated and drops its checkpoint otherwise.
 set -euo pipefail
 cd "$(dirname "$0")"
-STEPS=${STEPS:-200000}
-SEEDS=${SEEDS:-"1 2"}
-OUT=${OUT:-results/runs}
-# target:subtasks. Table 1 / Figure 4: battle alone, with each subtask, with all three;
-# Figure 5: each subtask alone; Figure 6: cn alone, with c, with s.
-GRID=${GRID:-"battle:none battle:c,cn,s cn:none cn:c cn:s battle:c battle:cn battle:s c:none s:none"}
+SEEDS=${SEEDS:-"1 2 3"}
+OUT=${OUT:-results/paper/runs}
+EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
+EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
+# Table 1 and Figure 4: Battle alone and with c, cn, s; Figure 6: cn alone, with c, with s;
+# Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
+GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
+c:none:300000 s:none:200000 battle:c:1000000:1 battle:cn:1000000:1 battle:s:1000000:1"}
 mkdir -p "$OUT"
-for seed in $SEEDS; do
-  for row in $GRID; do
-    target=${row%%:*}
-    subtasks=${row#*:}
-    dir="$OUT/$target+${subtasks//,/+}-seed$seed"
-    if [ -d "$dir" ]; then
-      args=(--resume "$dir")
-    else
-      args=(--target "$target" --subtasks "$subtasks" --steps "$STEPS" --seed "$seed" --run-dir "$dir")
+commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+git diff --quiet HEAD -- msc_a3c.py 2>/dev/null || commit="$commit+changes"
+cpu=$(grep -m1 "model name" /proc/cpuinfo 2>/dev/null | cut -d: -f2 | xargs || echo unknown)
+
+finish() {  # $1 run folder, $2 target: slim weights for evaluation, row.txt with commit, hardware, time
+  python - "$1" "$2" "$commit" "$(nproc) cores, $cpu" <<'EOF'
+import os, sys, time, torch
+run, target, commit, hardware = sys.argv[1:]
+state = torch.load(os.path.join(run, "checkpoint.pt"), map_location="cpu", weights_only=True)
+if target == "battle":
+    torch.save({k: state[k] for k in ("config", "counters", "elapsed", "params")}, os.path.join(run, "agent.pt"))
+with open(os.path.join(run, "row.txt"), "w") as f:
+    f.write(f"commit {commit}\nhardware {hardware}\nfinished {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n"
+            f"wall_seconds {state['elapsed']:.0f}\nagent_steps {state['counters']['T']}\n"
+            f"frames {4 * state['counters']['T']}\n" + "".join(f"T_{k} {v}\n" for k, v in state["counters"].items() if k != "T"))
+os.remove(os.path.join(run, "checkpoint.pt"))
+EOF
+}
+
+for row in $GRID; do
+  IFS=: read -r target subtasks steps seeds <<< "$row"
+  row_seeds=${seeds:-$SEEDS}
+  for seed in ${row_seeds//,/ }; do
+    name="$target+${subtasks//,/+}-seed$seed"
+    dir="$OUT/$name"
+    if [ ! -f "$dir/row.txt" ]; then
+      if [ -d "$dir" ]; then
+        args=(--resume "$dir")
+      else
+        args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
+      fi
+      echo "== $(date -u +%FT%TZ) $name: python msc_a3c.py ${args[*]}"
+      if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1; then
+        echo "   stopped or failed, see $OUT/$name.log"; exit 1
+      fi
+      finish "$dir" "$target"
+      echo "   $(grep wall_seconds "$dir/row.txt")"
     fi
-    echo "== $(date -u +%FT%TZ) $row seed $seed -> $dir"
-    start=$(date +%s)
-    python msc_a3c.py "${args[@]}" > "$dir.log" 2>&1 || { echo "   failed, see $dir.log"; continue; }
-    echo "   $(( $(date +%s) - start )) s: $(tail -n 2 "$dir.log" | head -n 1)"
+    if [ "$target" = battle ] && [ ! -f "$dir/eval.csv" ]; then
+      echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
+      rm -f "$dir/eval.csv.tmp"
+      if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
+          --out "$dir/eval.csv.tmp" > "$dir/eval.txt" 2>&1; then
+        echo "   evaluation stopped or failed, see $dir/eval.txt"; exit 1
+      fi
+      mv "$dir/eval.csv.tmp" "$dir/eval.csv"
+    fi
   done
 done
+python results/paper/report.py "$OUT"

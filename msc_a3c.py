@@ -76,6 +76,7 @@ RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (a
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
+PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are averaged
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
 
@@ -120,19 +121,20 @@ def a3c_loss(logits, values, actions, returns, beta=BETA):
 # ---------------------------------------------------------------------------
 # wad: a map shipped with ViZDoom (found under vizdoom.scenarios_path) or, for battle,
 # the project's own. Buttons and timeouts live in each scenarios/<task>.cfg; n_actions
-# repeats the button count so a model can be built without starting a game.
+# repeats the button count so a model can be built without starting a game. curve: what
+# --plot draws (c and cn: survival, since their reward holds the medkit bonus).
 TASKS = {
     "battle": dict(title="Battle", cfg="battle.cfg", wad=os.path.join(SCENARIOS, "battle.wad"),
                    maps=tuple(f"MAP{i:02d}" for i in range(1, 9)), n_actions=6, reward_scale=1.0,
-                   measures=("health", "kills", "items")),
+                   measures=("health", "kills", "items"), curve="reward"),
     "c": dict(title="Collect Medkits", cfg="c.cfg", wad="health_gathering.wad",
               maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-              measures=("health", "medkits")),
+              measures=("health", "medkits"), curve="length"),
     "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", wad="health_gathering_supreme.wad",
                maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-               measures=("health", "medkits")),
+               measures=("health", "medkits"), curve="length"),
     "s": dict(title="Shoot", cfg="s.cfg", wad="basic.wad",
-              maps=("MAP01",), n_actions=6, reward_scale=0.01, measures=("kills",)),
+              maps=("MAP01",), n_actions=6, reward_scale=0.01, measures=("kills",), curve="reward"),
 }
 MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # medkits: DoomTask counts
 
@@ -849,9 +851,24 @@ def write_recording(screens, path, task):
 # ---------------------------------------------------------------------------
 # Figures 4-6: learning curves from episodes.csv
 # ---------------------------------------------------------------------------
-def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
-    """Reward against agent steps T_i, one panel per task, one line per run (moving average of episodes)."""
-    curves = {}
+def seed_band(curves, smooth, points):
+    """Moving averages of `smooth` episodes of each (T_i, value) curve, read at `points` T_i where all have
+    data: the grid, and the mean, lowest and highest over the curves."""
+    averaged = []
+    for episodes in curves:
+        k = max(1, min(smooth, len(episodes)))
+        averaged.append((episodes[k - 1:, 0], np.convolve(episodes[:, 1], np.ones(k) / k, mode="valid")))
+    grid = np.linspace(max(x[0] for x, _ in averaged), min(x[-1] for x, _ in averaged), points)
+    ys = np.array([np.interp(grid, x, y) for x, y in averaged])
+    return grid, ys.mean(0), ys.min(0), ys.max(0)
+
+
+def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
+    """Each task's curve measure (moving average) against T_i: a panel per task of `tasks` (default all).
+
+    A line per kind of run (target and subtasks); several seeds: their mean with a band from lowest to highest.
+    """
+    groups = {}
     for run_dir in run_dirs:
         path = os.path.join(run_dir, "episodes.csv")
         if not os.path.isfile(path):
@@ -861,31 +878,35 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH):
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
         name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
-        for task in config["tasks"]:
-            points = sorted((int(r["T_i"]), float(r["reward"])) for r in rows if r["task"] == task)
-            if points:
-                curves.setdefault(task, []).append((f"{name} seed {config['seed']}", np.array(points)))
-    if not curves:
+        for task in [t for t in config["tasks"] if tasks is None or t in tasks]:
+            curve = TASKS[task]["curve"]
+            episodes = sorted((int(r["T_i"]), float(r[curve])) for r in rows if r["task"] == task)
+            if len(episodes) >= 2:
+                groups.setdefault(task, {}).setdefault(name, []).append((config["seed"], np.array(episodes)))
+    if not groups:
         fail("no finished episodes in those runs to plot")
     if os.path.exists(out):
         fail(f"{out} exists; choose another --out for the plot")
     import matplotlib                                   # optional: only --plot needs it
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    cols = min(2, len(curves))
-    rows = (len(curves) + cols - 1) // cols
+    cols = min(2, len(groups))
+    rows = (len(groups) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
-    for ax in axes.flat[len(curves):]:
+    for ax in axes.flat[len(groups):]:
         ax.set_visible(False)
-    for ax, (task, lines) in zip(axes.flat, curves.items()):
-        for name, points in lines:
-            k = max(1, min(smooth, len(points)))
-            mean = np.convolve(points[:, 1], np.ones(k) / k, mode="valid")
-            ax.plot(points[k - 1:, 0], mean, label=name)
+    for ax, (task, kinds) in zip(axes.flat, groups.items()):
+        for name, runs in kinds.items():
+            grid, mean, low, high = seed_band([episodes for _, episodes in runs], smooth, points)
+            seeds = ",".join(str(seed) for seed, _ in runs)
+            line, = ax.plot(grid, mean, label=f"{name}, seed{'s' * (len(runs) > 1)} {seeds}")
+            if len(runs) > 1:
+                ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(f"{TASKS[task]['title']} ({task})")
         ax.set_xlabel("agent steps of the task (T_i)")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-        ax.set_ylabel(f"episode reward, mean of {smooth}")
+        what = "episode length (agent steps)" if TASKS[task]["curve"] == "length" else "episode reward"
+        ax.set_ylabel(f"{what}, mean of {smooth}")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=100)

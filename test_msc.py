@@ -451,6 +451,16 @@ def test_resume_continues_model_counters_and_log(tmp_path):
 # ---------------------------------------------------------------------------
 # Evaluation and plots (issue: Table 1, Figures 4-6)
 # ---------------------------------------------------------------------------
+def test_seed_band_averages_the_seeds_where_all_have_episodes():
+    # seed A: moving average of 2 gives 1, 3, 5 at T_i 20, 30, 40; seed B: 10 at 30, 40, 50.
+    # Both have data on [30, 40]: A reads 3, 4, 5 at 30, 35, 40 (linear), B reads 10.
+    a = np.array([[10, 0], [20, 2], [30, 4], [40, 6]], dtype=float)
+    b = np.array([[20, 10], [30, 10], [40, 10], [50, 10]], dtype=float)
+    grid, mean, low, high = msc.seed_band([a, b], smooth=2, points=3)
+    assert grid.tolist() == [30, 35, 40]
+    assert mean.tolist() == [6.5, 7.0, 7.5] and low.tolist() == [3, 4, 5] and high.tolist() == [10, 10, 10]
+
+
 def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     config = tiny_config(tmp_path, "--steps", "300")
     msc.train(config, make_env=CueEnv, quiet=True)
