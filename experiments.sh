@@ -19,12 +19,17 @@ EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every a
 GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
 c:none:300000 s:none:200000 battle:c:1000000:1 battle:cn:1000000:1 battle:s:1000000:1"}
 mkdir -p "$OUT"
-commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-git diff --quiet HEAD -- msc_a3c.py 2>/dev/null || commit="$commit+changes"
 cpu=$(grep -m1 "model name" /proc/cpuinfo 2>/dev/null | cut -d: -f2 | xargs || echo unknown)
 
-finish() {  # $1 run folder, $2 target: slim weights for evaluation, row.txt with commit, hardware, time
-  python - "$1" "$2" "$commit" "$(nproc) cores, $cpu" <<'EOF'
+trainer_commit() {  # the commit of msc_a3c.py as it is now, +changes if it differs from it
+  local commit
+  commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+  git diff --quiet HEAD -- msc_a3c.py 2>/dev/null || commit="$commit+changes"
+  echo "$commit"
+}
+
+finish() {  # $1 run folder, $2 target, $3 commit: weights for evaluation, row.txt with commit, hardware, time
+  python - "$1" "$2" "$3" "$(nproc) cores, $cpu" <<'EOF'
 import os, sys, time, torch
 run, target, commit, hardware = sys.argv[1:]
 state = torch.load(os.path.join(run, "checkpoint.pt"), map_location="cpu", weights_only=True)
@@ -50,11 +55,12 @@ for row in $GRID; do
       else
         args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
       fi
-      echo "== $(date -u +%FT%TZ) $name: python msc_a3c.py ${args[*]}"
+      commit=$(trainer_commit)
+      echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"
       if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1; then
         echo "   stopped or failed, see $OUT/$name.log"; exit 1
       fi
-      finish "$dir" "$target"
+      finish "$dir" "$target" "$commit"
       echo "   $(grep wall_seconds "$dir/row.txt")"
     fi
     if [ "$target" = battle ] && [ ! -f "$dir/eval.csv" ]; then

@@ -180,7 +180,10 @@ def figures(kinds, out_dir):
         target = os.path.join(out_dir, filename)
         if os.path.exists(target):
             os.remove(target)
-        msc.plot_runs(chosen, target, tasks=tasks)
+        try:
+            msc.plot_runs(chosen, target, tasks=tasks)
+        except SystemExit:                          # plot_runs said why (no episodes yet)
+            print(f"{filename}: not drawn")
 
 
 def main(out):
