@@ -878,6 +878,8 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
         name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
+        if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
+            name += ", map rewards"
         for task in [t for t in config["tasks"] if tasks is None or t in tasks]:
             curve = TASKS[task]["curve"]
             episodes = sorted((int(r["T_i"]), float(r[curve])) for r in rows if r["task"] == task)
