@@ -7,7 +7,7 @@
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
-# A finished row keeps agent.pt (weights only) where it is evaluated and drops its checkpoint otherwise.
+# A finished row drops its checkpoint; a Battle row keeps agent.pt (the weights, for --eval).
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-"1 2 3"}
@@ -35,10 +35,12 @@ run, target, commit, hardware = sys.argv[1:]
 state = torch.load(os.path.join(run, "checkpoint.pt"), map_location="cpu", weights_only=True)
 if target == "battle":
     torch.save({k: state[k] for k in ("config", "counters", "elapsed", "params")}, os.path.join(run, "agent.pt"))
-with open(os.path.join(run, "row.txt"), "w") as f:
+T = state["counters"]["T"]
+with open(os.path.join(run, "row.txt.tmp"), "w") as f:
     f.write(f"commit {commit}\nhardware {hardware}\nfinished {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n"
-            f"wall_seconds {state['elapsed']:.0f}\nagent_steps {state['counters']['T']}\n"
-            f"frames {4 * state['counters']['T']}\n" + "".join(f"T_{k} {v}\n" for k, v in state["counters"].items() if k != "T"))
+            f"wall_seconds {state['elapsed']:.0f}\nagent_steps {T}\nframes {state['config']['frame_skip'] * T}\n"
+            + "".join(f"T_{k} {v}\n" for k, v in state["counters"].items() if k != "T"))
+os.replace(os.path.join(run, "row.txt.tmp"), os.path.join(run, "row.txt"))
 os.remove(os.path.join(run, "checkpoint.pt"))
 EOF
 }
@@ -50,8 +52,11 @@ for row in $GRID; do
     name="$target+${subtasks//,/+}-seed$seed"
     dir="$OUT/$name"
     if [ ! -f "$dir/row.txt" ]; then
-      if [ -d "$dir" ]; then
-        args=(--resume "$dir")
+      if [ -f "$dir/checkpoint.pt" ]; then
+        args=(--resume "$dir" --steps "$steps")
+      elif [ -d "$dir" ]; then
+        echo "$dir has no checkpoint to resume (stopped before its first); move it aside to start the row again"
+        exit 1
       else
         args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
       fi

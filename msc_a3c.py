@@ -858,7 +858,10 @@ def seed_band(curves, smooth, points):
     for episodes in curves:
         k = max(1, min(smooth, len(episodes)))
         averaged.append((episodes[k - 1:, 0], np.convolve(episodes[:, 1], np.ones(k) / k, mode="valid")))
-    grid = np.linspace(max(x[0] for x, _ in averaged), min(x[-1] for x, _ in averaged), points)
+    start, end = max(x[0] for x, _ in averaged), min(x[-1] for x, _ in averaged)
+    if start > end:
+        raise ValueError("the curves' T_i ranges do not overlap")
+    grid = np.linspace(start, end, points)
     ys = np.array([np.interp(grid, x, y) for x, y in averaged])
     return grid, ys.mean(0), ys.min(0), ys.max(0)
 
@@ -899,9 +902,13 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         ax.set_visible(False)
     for ax, (task, kinds) in zip(axes.flat, groups.items()):
         for name, runs in kinds.items():
-            grid, mean, low, high = seed_band([episodes for _, episodes in runs], smooth, points)
+            try:
+                grid, mean, low, high = seed_band([episodes for _, episodes in runs], smooth, points)
+            except ValueError as error:
+                fail(f"--plot: {name}, {task}: {error}; plot those seeds apart")
             seeds = ",".join(str(seed) for seed, _ in runs)
-            line, = ax.plot(grid, mean, label=f"{name}, seed{'s' * (len(runs) > 1)} {seeds}")
+            band = " (mean; band: lowest to highest)" if len(runs) > 1 else ""
+            line, = ax.plot(grid, mean, label=f"{name}, seed{'s' * (len(runs) > 1)} {seeds}{band}")
             if len(runs) > 1:
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(f"{TASKS[task]['title']} ({task})")

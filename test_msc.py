@@ -459,6 +459,8 @@ def test_seed_band_averages_the_seeds_where_all_have_episodes():
     grid, mean, low, high = msc.seed_band([a, b], smooth=2, points=3)
     assert grid.tolist() == [30, 35, 40]
     assert mean.tolist() == [6.5, 7.0, 7.5] and low.tolist() == [3, 4, 5] and high.tolist() == [10, 10, 10]
+    with pytest.raises(ValueError, match="do not overlap"):            # no T_i where both have data
+        msc.seed_band([a[:2], b[2:]], smooth=1, points=3)
 
 
 def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):

@@ -22,12 +22,17 @@ UNTRAINED = os.path.join(ROOT, "results", "learning", "eval-battle-untrained.csv
 
 
 def read_runs(out):
-    """Run folders of `out` by kind ("battle+c+cn+s"), each a list of (seed, folder) in seed order."""
-    kinds = {}
+    """Finished run folders of `out` (row.txt written) by kind ("battle+c+cn+s"), each [(seed, folder)]."""
+    kinds, unfinished = {}, []
     for path in sorted(glob.glob(os.path.join(out, "*-seed*"))):
         match = re.fullmatch(r"(.+)-seed(\d+)", os.path.basename(path))
-        if match and os.path.isfile(os.path.join(path, "episodes.csv")):
-            kinds.setdefault(match[1], []).append((int(match[2]), path))
+        if match and os.path.isdir(path):
+            if os.path.isfile(os.path.join(path, "row.txt")):
+                kinds.setdefault(match[1], []).append((int(match[2]), path))
+            else:
+                unfinished.append(os.path.basename(path))
+    if unfinished:
+        print(f"not finished, left out: {', '.join(unfinished)}\n")
     return {k: sorted(v) for k, v in kinds.items()}
 
 
@@ -50,7 +55,7 @@ def episodes(path, task):
 def mean_se(values):
     """Mean and standard error over seeds (se 0 for one seed)."""
     values = np.asarray(values, dtype=float)
-    return values.mean(), values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+    return values.mean(), (values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
 
 
 def table1(kinds):
@@ -58,7 +63,7 @@ def table1(kinds):
     print("## Table 1: Battle, Frag and Items per evaluation episode")
     print("mean +- standard error over the episodes of each agent; over seeds: mean, sd over seeds (n)\n")
     print(f"{'agent':24s} {'seed':>4s} {'episodes':>8s} {'Frag':>15s} {'Items':>15s} {'wall':>7s} {'frames':>10s}  commit")
-    means = {}
+    means, commits = {}, {}
     if os.path.isfile(UNTRAINED):
         with open(UNTRAINED, newline="") as f:
             r = next(csv.DictReader(f))
@@ -81,6 +86,7 @@ def table1(kinds):
                   f"{items:7.2f} +- {float(r['items_std']) / n ** .5:4.2f} {wall:>7s} {info.get('frames', '-'):>10s}  "
                   f"{info.get('commit', '-').split()[0]}")
             per_seed.append((frag, items))
+            commits.setdefault(subtasks, set()).add(info.get("commit", "-").split()[0])
         if per_seed:
             frags, items = np.array(per_seed).T
             sd = lambda v: f"{v.std(ddof=1):.2f}" if len(v) > 1 else "-"   # noqa: E731
@@ -88,47 +94,45 @@ def table1(kinds):
                   f" {items.mean():7.2f} sd {sd(items):>5s}   ({len(per_seed)} seeds)")
             means[subtasks] = (frags, items)
     print()
-    if "none" in means:
-        print("ratio to Battle alone (means over seeds; +- from the standard errors over seeds), paper's ratio")
-        for subtasks, (frags, items) in means.items():
+    if "none" in means and len(means) > 1:
+        print("ratio to Battle alone: means over seeds, +- propagated from the standard errors over seeds")
+        for subtasks, (frags, _) in means.items():
             if subtasks == "none":
                 continue
             parts = []
             for k, label in ((0, "Frag"), (1, "Items")):
                 (a, sa), (b, sb) = mean_se(means[subtasks][k]), mean_se(means["none"][k])
-                ratio = a / b
-                err = ratio * np.hypot(sa / a, sb / b)
+                error = f" +- {a / b * np.hypot(sa / a, sb / b):.2f}" if len(frags) > 1 else " (one seed: no error)"
                 paper = PAPER_TABLE1[subtasks][k] / PAPER_TABLE1["none"][k]
-                parts.append(f"{label} {ratio:.2f} +- {err:.2f} (paper {paper:.2f})")
-            print(f"  battle+{subtasks}: " + ", ".join(parts) + f"; seeds {len(frags)} vs {len(means['none'][0])}")
-    print()
+                parts.append(f"{label} {a / b:.2f}{error} (paper {paper:.2f})")
+            print(f"  battle+{subtasks}: " + ", ".join(parts) + f"; {len(frags)} seeds against {len(means['none'][0])};"
+                  f" commits {','.join(sorted(commits[subtasks]))} against {','.join(sorted(commits['none']))}")
+        print()
 
 
-def by_fifths(title, groups, task, measures, equal=True):
-    """Each group's measures over the episodes that ended in each fifth of [0, T_end], mean over seeds.
-
-    equal: T_end is the smallest final T_i of every run in the table (a comparison at equal T_i);
-    otherwise each run's own final T_i.
-    """
-    runs = {label: [(seed, path, *episodes(path, task)) for seed, path in members] for label, members in groups}
-    runs = {label: [r for r in members if len(r[2])] for label, members in runs.items()}
-    runs = {label: members for label, members in runs.items() if members}
+def by_fifths(title, groups, task, measures):
+    """Each group's measures over the episodes that ended in each fifth of [0, T_end], mean over seeds,
+    where T_end is the smallest last T_i of all the runs: a comparison at equal T_i."""
+    runs = {}
+    for label, members in groups:
+        with_episodes = [(seed, *episodes(path, task)) for seed, path in members]
+        if any(len(t_i) for _, t_i, _ in with_episodes):
+            runs[label] = [run for run in with_episodes if len(run[1])]
     if not runs:
         return
-    end = min(int(r[2][-1]) for members in runs.values() for r in members)
+    end = min(int(t_i[-1]) for members in runs.values() for _, t_i, _ in members)
     print(f"## {title}")
-    print(f"{task}: mean per episode over the episodes that ended in each fifth of T_i in "
-          + (f"[0, {end}] (equal T_i for every run)" if equal else "[0, the run's last T_i]")
-          + "; then over seeds (the seeds' range in brackets)\n")
-    print(f"{'run':30s} {'seeds':>6s} {'measure':8s} " + " ".join(f"{'fifth ' + str(k + 1):>20s}" for k in range(5)))
+    print(f"{task}: mean per episode over the episodes that ended in each fifth of T_i in [0, {end}] (equal T_i "
+          "for every run); then over seeds (the seeds' range in brackets)\n")
+    print(f"{'run':30s} {'seeds':>6s} {'measure':8s} " + " ".join(f"{'fifth ' + str(k + 1):>24s}" for k in range(5)))
     for label, members in runs.items():
         for measure in measures:
             cells = []
             for k in range(5):
+                low, high = k * end / 5, (k + 1) * end / 5
                 values = []
-                for _, _, t_i, rows in members:
-                    last = end if equal else int(t_i[-1])
-                    inside = [float(r[measure]) for t, r in zip(t_i, rows) if k * last / 5 < t <= (k + 1) * last / 5]
+                for _, t_i, rows in members:
+                    inside = [float(r[measure]) for t, r in zip(t_i, rows) if low < t <= high]
                     if inside:
                         values.append(np.mean(inside))
                 if values:
@@ -137,7 +141,7 @@ def by_fifths(title, groups, task, measures, equal=True):
                 else:
                     cells.append("-")
             print(f"{label:30s} {','.join(str(r[0]) for r in members):>6s} {measure:8s} "
-                  + " ".join(f"{c:>20s}" for c in cells))
+                  + " ".join(f"{c:>24s}" for c in cells))
     print()
 
 
@@ -160,7 +164,7 @@ def first_last_fifth(kinds, name):
 
 
 def figures(kinds, out_dir):
-    """Figures 4, 5 and 6 as PNG files beside the runs (each rewritten)."""
+    """Figures 4, 5 and 6 as PNG files beside the runs folder (this script's own files: each is rewritten)."""
     try:
         import matplotlib  # noqa: F401 - optional
     except ImportError:
