@@ -1209,7 +1209,7 @@ def main(argv=None):
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
     total = sum(config["thresholds"].values())
-    left = total - (state["counters"]["T"] if state else 0)
+    left = max(total - (state["counters"]["T"] if state else 0), 0)
     speed = STEPS_PER_CORE * min(CORES, config["threads"])
     print(f"steps: {total} in all tasks ({total * FRAME_SKIP} frames), {left} to go: roughly "
           f"{duration(left / speed)} at {speed} agent steps/s ({STEPS_PER_CORE} per core, as benchmarked)", flush=True)
