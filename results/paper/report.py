@@ -58,6 +58,15 @@ def mean_se(values):
     return values.mean(), (values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
 
 
+def evaluation(path):
+    """An eval.csv's Frag and Items means, and the text 'mean +- standard error' of each over its episodes."""
+    with open(path, newline="") as f:
+        r = next(csv.DictReader(f))
+    n = int(r["episodes"])
+    cells = [f"{float(r[m + '_mean']):7.2f} +- {float(r[m + '_std']) / n ** .5:4.2f}" for m in ("kills", "items")]
+    return n, float(r["kills_mean"]), float(r["items_mean"]), " ".join(cells)
+
+
 def table1(kinds):
     """Table 1: each Battle agent's evaluation, the mean over seeds, and the ratio joint / alone."""
     print("## Table 1: Battle, Frag and Items per evaluation episode")
@@ -65,25 +74,18 @@ def table1(kinds):
     print(f"{'agent':24s} {'seed':>4s} {'episodes':>8s} {'Frag':>15s} {'Items':>15s} {'wall':>7s} {'frames':>10s}  commit")
     means, commits = {}, {}
     if os.path.isfile(UNTRAINED):
-        with open(UNTRAINED, newline="") as f:
-            r = next(csv.DictReader(f))
-        n = int(r["episodes"])
-        print(f"{'untrained policy':24s} {'':>4s} {n:8d} {float(r['kills_mean']):7.2f} +- {float(r['kills_std']) / n ** .5:4.2f} "
-              f"{float(r['items_mean']):7.2f} +- {float(r['items_std']) / n ** .5:4.2f}")
+        n, _, _, cells = evaluation(UNTRAINED)
+        print(f"{'untrained policy':24s} {'':>4s} {n:8d} {cells}")
     for subtasks in PAPER_TABLE1:
         name = f"battle+{subtasks}"
         per_seed = []
         for seed, path in kinds.get(name, []):
             if not os.path.isfile(os.path.join(path, "eval.csv")):
                 continue
-            with open(os.path.join(path, "eval.csv"), newline="") as f:
-                r = next(csv.DictReader(f))
-            n = int(r["episodes"])
-            frag, items = float(r["kills_mean"]), float(r["items_mean"])
+            n, frag, items, cells = evaluation(os.path.join(path, "eval.csv"))
             info = row_info(path)
             wall = f"{int(info['wall_seconds']) / 60:.0f} min" if "wall_seconds" in info else "-"
-            print(f"{name:24s} {seed:4d} {n:8d} {frag:7.2f} +- {float(r['kills_std']) / n ** .5:4.2f} "
-                  f"{items:7.2f} +- {float(r['items_std']) / n ** .5:4.2f} {wall:>7s} {info.get('frames', '-'):>10s}  "
+            print(f"{name:24s} {seed:4d} {n:8d} {cells} {wall:>7s} {info.get('frames', '-'):>10s}  "
                   f"{info.get('commit', '-').split()[0]}")
             per_seed.append((frag, items))
             commits.setdefault(subtasks, set()).add(info.get("commit", "-").split()[0])
@@ -170,15 +172,13 @@ def figures(kinds, out_dir):
     except ImportError:
         print("figures: skipped (matplotlib is not installed)")
         return
-    paths = lambda names: [p for n in names for _, p in kinds.get(n, [])]   # noqa: E731
-    plans = [("fig4-battle.png", ["battle+none", "battle+c+cn+s"], ["battle"]),
-             ("fig4-battle-rows.png", ["battle+none", "battle+c", "battle+cn", "battle+s", "battle+c+cn+s"], ["battle"]),
-             ("fig5-slaves.png", ["c+none", "cn+none", "s+none", "battle+c+cn+s"], ["c", "cn", "s"]),
-             ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"])]
-    for filename, names, tasks in plans:
-        chosen = paths(names)
-        if filename == "fig4-battle-rows.png":      # seed 1 of every kind
-            chosen = [p for n in names for s, p in kinds.get(n, []) if s == 1]
+    plans = [("fig4-battle.png", ["battle+none", "battle+c+cn+s"], ["battle"], None),
+             ("fig4-battle-rows.png", ["battle+none", "battle+c", "battle+cn", "battle+s", "battle+c+cn+s"],
+              ["battle"], 1),                       # seed 1 of every kind
+             ("fig5-slaves.png", ["c+none", "cn+none", "s+none", "battle+c+cn+s"], ["c", "cn", "s"], None),
+             ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"], None)]
+    for filename, names, tasks, only_seed in plans:
+        chosen = [p for n in names for s, p in kinds.get(n, []) if only_seed in (None, s)]
         if not chosen:
             continue
         target = os.path.join(out_dir, filename)
