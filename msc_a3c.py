@@ -77,6 +77,7 @@ RECORD_CAPTION = 24            # pixel rows below the screen for the two caption
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are averaged
+ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
 
@@ -155,6 +156,12 @@ def preprocess(screen):
     return ((cols[..., 0] + cols[..., 1] + cols[..., 2] + cols[..., 3]) // 12).astype(np.uint8)
 
 
+def make_engine_folder():
+    """Create ./_vizdoom/ before any engine starts: engines started at once race to make it, and a loser
+    crashes the whole process (segfault) instead of raising."""
+    os.makedirs(ENGINE_FOLDER, exist_ok=True)
+
+
 class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics.
 
@@ -172,6 +179,7 @@ class DoomTask:
         game.set_window_visible(False)
         game.set_sound_enabled(False)
         game.set_seed(int(seed) % (2 ** 31))
+        make_engine_folder()
         game.init()
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
@@ -1182,6 +1190,12 @@ def main(argv=None):
     if argv is None:                          # the command line; a caller's own handlers are left alone
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, leave_cleanly)
+    if not args.plot:                         # every other mode starts engines
+        try:
+            make_engine_folder()
+        except OSError as error:
+            fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
+                 f"there ({error.strerror}); run from a writable folder")
     if args.eval:
         evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
                          args.out or "evaluation.csv", args.record)

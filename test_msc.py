@@ -73,9 +73,9 @@ def tiny_config(tmp_path, *extra, name="run"):
     return config
 
 
-def cli(*args, timeout=240):
+def cli(*args, timeout=240, cwd=HERE):
     return subprocess.run([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=HERE)
+                          text=True, timeout=timeout, cwd=cwd)
 
 
 # ---------------------------------------------------------------------------
@@ -366,6 +366,14 @@ def test_bad_input_real_process_and_existing_run_dir_untouched(tmp_path):
     assert result.returncode == 2 and "fewer than the 3 tasks" in result.stderr
 
 
+def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_path):
+    (tmp_path / "_vizdoom").write_text("a file where ViZDoom wants its folder")
+    result = cli("--target", "c", "--subtasks", "none", "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+    assert "./_vizdoom/" in result.stderr and "File exists" in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
     config = tiny_config(tmp_path)
     msc.train(config, make_env=CueEnv, quiet=True)
@@ -501,10 +509,13 @@ def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monk
 # Real ViZDoom: every task trains a few hundred steps and leaves its files
 # ---------------------------------------------------------------------------
 def test_real_vizdoom_run_of_every_task(tmp_path):
+    # From a fresh working folder: four engines starting at once there once raced to create ./_vizdoom/,
+    # and the loser crashed the process (CI, ViZDoom 1.3.2).
     run_dir = tmp_path / "all"
     result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "700",
-                 "--run-dir", str(run_dir), "--seed", "3")
+                 "--run-dir", str(run_dir), "--seed", "3", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
+    assert (tmp_path / "_vizdoom").is_dir() and "Failed to create" not in result.stderr
     assert "checkpoint:" in result.stdout
     config = json.load(open(run_dir / "config.json"))
     assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
