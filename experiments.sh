@@ -4,6 +4,7 @@
 #
 #   bash experiments.sh                                  # the whole grid, as in results/README.md
 #   GRID="battle:c,cn,s:1000000:1" bash experiments.sh   # some rows
+#   OUT=results/paper/controls THREADS=8 GRID="battle:none:1000000:1" bash experiments.sh   # a control
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
@@ -14,6 +15,7 @@ SEEDS=${SEEDS:-"1 2 3"}
 OUT=${OUT:-results/paper/runs}
 EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
 EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
+THREADS=${THREADS:-}          # worker threads of a new row; empty: the trainer's default, 16
 # Table 1 and Figure 4: Battle alone and with c, cn, s; Figure 6: cn alone, with c, with s;
 # Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
 GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
@@ -59,6 +61,7 @@ for row in $GRID; do
         exit 1
       else
         args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
+        if [ -n "$THREADS" ]; then args+=(--threads "$THREADS"); fi
       fi
       commit=$(trainer_commit)
       echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"
