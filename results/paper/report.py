@@ -166,7 +166,7 @@ def first_last_fifth(kinds, name):
 
 
 def figures(kinds, out_dir):
-    """Figures 4, 5 and 6 as PNG files beside the runs folder (this script's own files: each is rewritten)."""
+    """Figures 4, 5 and 6 as PNG files in out_dir (this script's own files: each is rewritten)."""
     try:
         import matplotlib  # noqa: F401 - optional
     except ImportError:
@@ -203,7 +203,8 @@ def main(out):
         by_fifths(f"Figure 5: {task} alone and as a slave of Battle, at equal T_i", pick(f"{task}+none", "battle+c+cn+s"),
                   task, [msc.TASKS[task]["curve"]])
     by_fifths("Figure 6: cn alone, with c, with s, at equal T_i", pick("cn+none", "cn+c", "cn+s"), "cn", ["length"])
-    figures(kinds, os.path.dirname(os.path.abspath(out)))
+    out = os.path.abspath(out)   # results/paper/runs draws results/paper/fig*.png; another folder, its own
+    figures(kinds, os.path.dirname(out) if os.path.basename(out) == "runs" else out)
 
 
 if __name__ == "__main__":
