@@ -28,6 +28,8 @@ import sys
 import threading
 import time
 import types
+import warnings
+from typing import List, Tuple
 
 import numpy as np
 import torch
@@ -93,6 +95,17 @@ def fail(message):
     sys.exit(2)
 
 
+def compiled(fn):
+    """fn as TorchScript, whose whole body runs in C++ without holding Python's GIL; fn itself (the same
+    operations, run by Python) where this torch has no TorchScript or cannot compile it (README, Throughput)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")                   # TorchScript is deprecated in torch 2.x
+            return torch.jit.script(fn)
+    except Exception:                                         # noqa: BLE001 - any failure: the eager twin
+        return fn
+
+
 # ---------------------------------------------------------------------------
 # 3.1 Preliminaries: A3C
 # ---------------------------------------------------------------------------
@@ -148,12 +161,18 @@ def wad_path(task):
     return os.path.join(vizdoom.scenarios_path, wad)
 
 
+def pool_screen(screen: torch.Tensor) -> torch.Tensor:
+    """A 120x160 grey screen to the network's 40x40 input: the mean of each 3x4 block, floored (README,
+    Deviations). In torch, not numpy: numpy holds Python's GIL through these small sums, torch does not."""
+    return F.avg_pool2d(screen.unsqueeze(0).float(), (3, 4)).to(torch.uint8)[0]
+
+
+POOL_SCREEN = compiled(pool_screen)
+
+
 def preprocess(screen):
-    """A 120x160 grey screen to the network's 40x40 input: the mean of each 3x4 block (README, Deviations)."""
-    rows = screen.reshape(HEIGHT, 3, SCREEN_W).astype(np.uint16)
-    rows = rows[:, 0] + rows[:, 1] + rows[:, 2]            # explicit sums: 17 us a frame, .mean() takes 100
-    cols = rows.reshape(HEIGHT, WIDTH, 4)
-    return ((cols[..., 0] + cols[..., 1] + cols[..., 2] + cols[..., 3]) // 12).astype(np.uint8)
+    """pool_screen of a numpy screen, as a numpy frame."""
+    return POOL_SCREEN(torch.from_numpy(screen)).numpy()
 
 
 def make_engine_folder():
@@ -226,6 +245,34 @@ class DoomTask:
 # ---------------------------------------------------------------------------
 # 3.3 Architecture design (Figure 2)
 # ---------------------------------------------------------------------------
+def cnn_features(frames: torch.Tensor, convs: List[torch.Tensor]) -> torch.Tensor:
+    """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F); convs: each layer's weight, bias."""
+    x = frames.float().flatten(2)
+    # Each frame to zero mean and unit variance (README, Deviations); a flat frame stays flat. Written out:
+    # torch.std_mean took 43 us on one stack here, these lines 20 (the same values to 3e-7).
+    x = x - x.mean(2, keepdim=True)
+    std = (x.pow(2).sum(2, keepdim=True) / (x.shape[2] - 1)).sqrt_().clamp_(min=1.0)
+    # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
+    x = (x / std).view(frames.shape).contiguous(memory_format=torch.channels_last)
+    for i in range(len(convs) // 2):
+        x = F.elu(F.conv2d(x, convs[2 * i], convs[2 * i + 1], stride=2, padding=1))
+    return x.flatten(1)
+
+
+def policy_step(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: List[torch.Tensor],
+                lstm: List[torch.Tensor], head: List[torch.Tensor],
+                generator: torch.Generator) -> Tuple[int, torch.Tensor, torch.Tensor]:
+    """One acting step: perception network, then the head's policy, then a_t ~ pi(. | s_t) -> (a_t, h, c)."""
+    h, c = torch.lstm_cell(cnn_features(frames, convs), [h, c], lstm[0], lstm[1], lstm[2], lstm[3])
+    logits = F.linear(h, head[0][:-1], head[1][:-1])            # the policy rows of the decision network
+    cdf = torch.softmax(logits, 1)[0].cumsum(0)
+    u = torch.rand(1, generator=generator)                      # a_t: the first action whose cumulative
+    return int((cdf < u * cdf[-1]).sum()), h, c                 # probability exceeds u ~ U(0, 1)
+
+
+POLICY_STEP = compiled(policy_step)
+
+
 class MasterSlaveNet(nn.Module):
     """Figure 2: a shared perception network (four-layer CNN, then LSTM) and k decision networks."""
 
@@ -240,6 +287,10 @@ class MasterSlaveNet(nn.Module):
         # One decision network per task: policy logits over its own actions, then the value.
         self.heads = nn.ModuleDict({t: nn.Linear(LSTM_SIZE, n + 1) for t, n in action_sizes.items()})
         self.initialise()
+        # The same tensors as plain lists, the form policy_step takes.
+        self.conv_params = [p for conv in self.convs for p in (conv.weight, conv.bias)]
+        self.lstm_params = [self.lstm.weight_ih_l0, self.lstm.weight_hh_l0, self.lstm.bias_ih_l0, self.lstm.bias_hh_l0]
+        self.head_params = {t: [head.weight, head.bias] for t, head in self.heads.items()}
 
     @torch.no_grad()
     def initialise(self):
@@ -262,21 +313,11 @@ class MasterSlaveNet(nn.Module):
 
     def cnn(self, frames):
         """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
-        x = frames.float()
-        # Each frame to zero mean and unit variance (README, Deviations); a flat frame stays flat.
-        std, mean = torch.std_mean(x, (2, 3), keepdim=True)
-        x = (x - mean) / std.clamp_(min=1.0)
-        # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
-        x = x.contiguous(memory_format=torch.channels_last)
-        for conv in self.convs:
-            x = F.elu(F.conv2d(x, conv.weight, conv.bias, stride=2, padding=1))
-        return x.flatten(1)
+        return cnn_features(frames, self.conv_params)
 
     def perceive(self, frames, state):
         """One step of the perception network: frames (1, 4, H, W) and LSTM state (h, c) -> new (h, c)."""
-        lstm = self.lstm
-        return torch.lstm_cell(self.cnn(frames), state, lstm.weight_ih_l0, lstm.weight_hh_l0,
-                               lstm.bias_ih_l0, lstm.bias_hh_l0)
+        return torch.lstm_cell(self.cnn(frames), state, *self.lstm_params)
 
     def perceive_rollout(self, frames, state):
         """The perception network over a rollout (n, 4, H, W) from the LSTM state at its start -> h (n, 256)."""
@@ -298,9 +339,9 @@ def zero_state():
 
 def act(net, frames, state, task, generator):
     """Sample a_t from pi(. | s_t) of `task`'s head, the only one that acts (3.3) -> (a_t, new LSTM state)."""
-    state = net.perceive(frames, state)
-    logits, _ = net.decide(state[0], task)
-    return torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item(), state
+    action, h, c = POLICY_STEP(frames, state[0], state[1], net.conv_params, net.lstm_params,
+                               net.head_params[task], generator)
+    return action, (h, c)
 
 
 def flatten_into(params):
@@ -368,9 +409,6 @@ def thresholds(target, threads, master_steps):
 # ---------------------------------------------------------------------------
 def actor_learner(run, thread_id, task, game, generator):
     """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i."""
-    local = MasterSlaveNet({task: TASKS[task]["n_actions"]})              # thread-specific theta^p', theta_i^d'
-    local_flat = parameter_groups(local)
-    local_params = local.perception() + list(local.heads[task].parameters())
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
@@ -378,19 +416,21 @@ def actor_learner(run, thread_id, task, game, generator):
     frames[0], state = game.reset(), zero_state()    # a new episode's stack repeats its first frame
     episode_reward, episode_length = 0.0, 0
     while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
-        with run.slots:                                               # this thread's turn (see RolloutSlots)
-            local_flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
-            local_flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
+        with run.slots as slot:                                       # this thread's turn (see RolloutSlots)
+            local = run.local[slot]                                   # thread-specific theta^p', theta_i^d'
+            local.flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
+            local.flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
             start_state, done, n = state, False, 0                    # t_start = t
-            while not done and n < T_MAX and not run.stop.is_set():   # until terminal s_t or t - t_start == t_max
-                with torch.no_grad():                                 # a_t from pi(a_t | s_t; theta^p', theta_i^d')
-                    actions[n], state = act(local, torch.from_numpy(frames[n:n + 1]), state, task, generator)
-                reward, done, frame = game.step(actions[n])           # r_t and s_t+1
-                rewards[n] = reward * scale
-                episode_reward += reward
-                n += 1                                                # t <- t + 1
-                if not done:
-                    frames[n, :-1], frames[n, -1] = frames[n - 1, 1:], frame
+            with torch.no_grad():                                     # acting needs no gradients
+                while not done and n < T_MAX and not run.stop.is_set():  # until terminal s_t or t - t_start == t_max
+                    # a_t from pi(a_t | s_t; theta^p', theta_i^d')
+                    actions[n], state = act(local.net, torch.from_numpy(frames[n:n + 1]), state, task, generator)
+                    reward, done, frame = game.step(actions[n])       # r_t and s_t+1
+                    rewards[n] = reward * scale
+                    episode_reward += reward
+                    n += 1                                            # t <- t + 1
+                    if not done:
+                        frames[n, :-1], frames[n, -1] = frames[n - 1, 1:], frame
             if n == 0:                                                # stopped before the first step
                 break
             with run.lock:
@@ -402,13 +442,14 @@ def actor_learner(run, thread_id, task, game, generator):
             # the state saved at t_start. Same theta' throughout, so the same gradient as keeping the acting
             # graph. A non-terminal s_t rides along for R.
             m = n if done else n + 1
-            logits, values = local.decide(local.perceive_rollout(torch.from_numpy(frames[:m]), start_state), task)
+            logits, values = local.net.decide(local.net.perceive_rollout(torch.from_numpy(frames[:m]), start_state),
+                                              task)
             R = 0.0 if done else values[n].item()                     # R = 0 for terminal s_t, else V(s_t)
             returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # the backward loop R <- r_i + gamma R
             loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
-            grads = checked_gradient(run, thread_id, task, torch.autograd.grad(loss, local_params))  # d theta
+            grads = checked_gradient(run, thread_id, task, torch.autograd.grad(loss, local.params[task]))  # d theta
             if grads is not None:
-                d_perception, d_head = grads.split([local_flat["perception"].numel(), local_flat[task].numel()])
+                d_perception, d_head = grads.split([local.flat["perception"].numel(), local.flat[task].numel()])
                 eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
                 eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
                 run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
@@ -428,27 +469,36 @@ def actor_learner(run, thread_id, task, game, generator):
 # machine: 16 threads on few cores, engines that may die, and Ctrl-C.
 
 class RolloutSlots:
-    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served."""
+    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served.
+
+    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'.
+    """
 
     def __init__(self, n):
-        self.free, self.mutex, self.waiting = n, threading.Lock(), collections.deque()
+        self.free, self.mutex, self.waiting = list(range(n)), threading.Lock(), collections.deque()
+        self.held = {}                   # thread -> its slot
 
     def __enter__(self):
         with self.mutex:
             if self.free:
-                self.free -= 1
-                return
-            turn = threading.Lock()
-            turn.acquire()
+                slot = self.held[threading.get_ident()] = self.free.pop()
+                return slot
+            turn = [threading.Lock(), None]
+            turn[0].acquire()
             self.waiting.append(turn)
-        turn.acquire()                   # released by the thread that hands its slot over
+        turn[0].acquire()                # released by the thread that hands its slot over, in turn[1]
+        self.held[threading.get_ident()] = turn[1]
+        return turn[1]
 
     def __exit__(self, *exc):
         with self.mutex:
+            slot = self.held.pop(threading.get_ident())
             if self.waiting:
-                self.waiting.popleft().release()
+                turn = self.waiting.popleft()
+                turn[1] = slot
+                turn[0].release()
             else:
-                self.free += 1
+                self.free.append(slot)
 
 
 def batch_scheduling():
@@ -643,6 +693,14 @@ def status_line(run, started, history):
     return " | ".join(parts), (now, T)
 
 
+def local_network(tasks):
+    """A copy theta^p', theta_i^d' for one rollout slot: a rollout syncs it at its start and uses it only until
+    its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
+    net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})
+    return types.SimpleNamespace(net=net, flat=parameter_groups(net),
+                                 params={t: net.perception() + list(net.heads[t].parameters()) for t in tasks})
+
+
 def new_run(config, make_env, resume_state=None, threads=None):
     """Everything the workers share: weights, RMSProp, counters, locks, logs (Algorithm 1's globals)."""
     tasks = config["tasks"]
@@ -656,11 +714,12 @@ def new_run(config, make_env, resume_state=None, threads=None):
         counters.update(resume_state["counters"])
         rng_states = resume_state.get("rng_states", {})
     threads = threads or config["thread_tasks"]
+    n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads))
     return types.SimpleNamespace(
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
-        slots=RolloutSlots(CORES + ROLLOUT_SLOTS_OVER_CORES),
+        slots=RolloutSlots(n_slots), local=[local_network(tasks) for _ in range(n_slots)],
         rng_states=rng_states, generators={}, ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
         bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(), restarts=collections.Counter(),
@@ -981,8 +1040,9 @@ class Timed:
 
     def __enter__(self):
         started = time.perf_counter()
-        self.obj.__enter__()
+        entered = self.obj.__enter__()
         self._add(started)
+        return entered
 
     def __exit__(self, *exc):
         return self.obj.__exit__(*exc)

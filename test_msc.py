@@ -227,7 +227,7 @@ def test_rollout_slots_hold_back_the_rest_and_serve_in_arrival_order():
     slots.__exit__(None, None, None)
     for t in threads:
         t.join(5)
-    assert order == ["first", "second", "third"] and slots.free == 1
+    assert order == ["first", "second", "third"] and slots.free == [0]
 
 
 def test_rollout_slots_never_exceed_their_number():
@@ -249,7 +249,7 @@ def test_rollout_slots_never_exceed_their_number():
         t.start()
     for t in threads:
         t.join(10)
-    assert peak[0] == 3 and inside[0] == 0 and slots.free == 3
+    assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2]
 
 
 def test_rollout_recompute_equals_acting_steps():
@@ -312,7 +312,7 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
     config = tiny_config(tmp_path, "--threads", "8", "--steps", "2000")
     counters, run = msc.train(config, make_env=CueEnv, quiet=True)
-    assert run.slots.free == 2 and counters["c"] > 2000 and counters["s"] > 2000
+    assert sorted(run.slots.free) == [0, 1] and counters["c"] > 2000 and counters["s"] > 2000
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
     # one CueEnv episode per turn: served in arrival order, every thread gets about the same number
