@@ -273,6 +273,13 @@ def policy_step(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: L
 POLICY_STEP = compiled(policy_step)
 
 
+def compiled_path():
+    """What the run prints: which path acting and pooling take."""
+    if POLICY_STEP is policy_step or POOL_SCREEN is pool_screen:
+        return "acting: eager (this torch cannot compile it with TorchScript)"
+    return "acting: TorchScript"
+
+
 class MasterSlaveNet(nn.Module):
     """Figure 2: a shared perception network (four-layer CNN, then LSTM) and k decision networks."""
 
@@ -1055,6 +1062,7 @@ def benchmark(config, seconds, make_env=None):
     RMSProp steps, and the rest (forward and backward passes).
     """
     results, shares = {}, {}
+    print(compiled_path(), flush=True)
     games = make_env or training_games(config)
     phases = [("env", functools.partial(play, policy=False), config["thread_tasks"]),
               ("act", functools.partial(play, policy=True), config["thread_tasks"]),
@@ -1281,7 +1289,7 @@ def main(argv=None):
     print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
-          + (f"  resumed at T={state['counters']['T']}" if state else ""), flush=True)
+          + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
     total = sum(config["thresholds"].values())
     left = max(total - (state["counters"]["T"] if state else 0), 0)
     speed = STEPS_PER_CORE * min(CORES, config["threads"])

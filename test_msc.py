@@ -234,22 +234,27 @@ def test_rollout_slots_never_exceed_their_number():
     slots, lock = msc.RolloutSlots(3), threading.Lock()
     inside, peak = [0], [0]
 
+    held, clashes = set(), []
+
     def rollouts():
         for _ in range(20):
-            with slots:
+            with slots as slot:
                 with lock:
                     inside[0] += 1
                     peak[0] = max(peak[0], inside[0])
+                    clashes.extend([slot] if slot in held else [])   # a slot's copy of theta' is one thread's
+                    held.add(slot)
                 time.sleep(0.001)
                 with lock:
                     inside[0] -= 1
+                    held.discard(slot)
 
     threads = [threading.Thread(target=rollouts) for _ in range(12)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(10)
-    assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2]
+    assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2] and clashes == []
 
 
 def test_rollout_recompute_equals_acting_steps():
@@ -264,6 +269,51 @@ def test_rollout_recompute_equals_acting_steps():
             hs.append(hc[0])
         batch = net.perceive_rollout(frames, state)
     assert torch.allclose(torch.cat(hs), batch, atol=1e-5)
+
+
+def policy_inputs(net, task):
+    frames = torch.randint(0, 256, (1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
+    h, c = torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE)
+    return frames, h, c, net.conv_params, net.lstm_params, net.head_params[task]
+
+
+def test_compiled_steps_are_torchscript_here_and_equal_their_eager_twins():
+    assert isinstance(msc.POLICY_STEP, torch.jit.ScriptFunction)      # this torch has TorchScript
+    assert isinstance(msc.POOL_SCREEN, torch.jit.ScriptFunction)
+    torch.manual_seed(0)
+    net = msc.MasterSlaveNet({"s": 6})
+    with torch.no_grad():
+        for trial in range(20):
+            inputs = policy_inputs(net, "s")
+            a1, h1, c1 = msc.POLICY_STEP(*inputs, torch.Generator().manual_seed(trial))
+            a2, h2, c2 = msc.policy_step(*inputs, torch.Generator().manual_seed(trial))
+            assert a1 == a2 and torch.allclose(h1, h2, atol=1e-6) and torch.allclose(c1, c2, atol=1e-6)
+            # and the same state as the update's path (module calls)
+            h3, c3 = net.perceive(inputs[0], (inputs[1], inputs[2]))
+            assert torch.allclose(h1, h3, atol=1e-5) and torch.allclose(c1, c3, atol=1e-5)
+    screen = torch.randint(0, 256, (msc.SCREEN_H, msc.SCREEN_W), dtype=torch.uint8)
+    assert torch.equal(msc.POOL_SCREEN(screen), msc.pool_screen(screen))
+
+
+@pytest.mark.parametrize("step", ["POLICY_STEP", "policy_step"])
+def test_policy_step_samples_actions_with_the_policys_probabilities(step):
+    net = msc.MasterSlaveNet({"s": 6})
+    probs = torch.tensor([0.05, 0.1, 0.15, 0.2, 0.0, 0.5])
+    with torch.no_grad():
+        net.heads["s"].weight.zero_()
+        net.heads["s"].bias[:-1] = torch.log(probs.clamp(min=1e-30))   # logits whose softmax is probs
+        inputs = policy_inputs(net, "s")
+        generator = torch.Generator().manual_seed(5)
+        counts = np.bincount([getattr(msc, step)(*inputs, generator)[0] for _ in range(20000)], minlength=6)
+    # binomial standard error at p = 0.5 and 20000 draws is 0.0035; 4 of them
+    assert counts[4] == 0 and np.abs(counts / 20000 - probs.numpy()).max() < 0.014, counts
+
+
+def test_compiled_falls_back_to_the_eager_function(monkeypatch):
+    def no_torchscript(fn):
+        raise RuntimeError("no TorchScript in this build")
+    monkeypatch.setattr(torch.jit, "script", no_torchscript)
+    assert msc.compiled(msc.policy_step) is msc.policy_step
 
 
 def test_flat_groups_are_the_parameters():
