@@ -5,6 +5,7 @@
 #   bash experiments.sh                                  # the whole grid, as in results/README.md
 #   GRID="battle:c,cn,s:1000000:1" bash experiments.sh   # some rows
 #   OUT=results/paper/controls THREADS=8 GRID="battle:none:1000000:1" bash experiments.sh   # a control
+#   JOBS=4 bash experiments.sh                           # four rows at once, on a many-core machine
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
@@ -16,6 +17,8 @@ OUT=${OUT:-results/paper/runs}
 EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
 EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
 THREADS=${THREADS:-}          # worker threads of a new row; empty: the trainer's default, 16
+JOBS=${JOBS:-1}               # rows trained at once (several on a machine with many cores; README, Throughput)
+case "$JOBS" in ''|*[!0-9]*|0) echo "JOBS must be a positive integer, not '$JOBS'"; exit 2;; esac
 # Table 1 and Figure 4: Battle alone and with c, cn, s; Figure 6: cn alone, with c, with s;
 # Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
 GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
@@ -47,39 +50,60 @@ os.remove(os.path.join(run, "checkpoint.pt"))
 EOF
 }
 
+run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resume) the row, then evaluate it
+  local target=$1 subtasks=$2 steps=$3 seed=$4 name dir commit args
+  name="$target+${subtasks//,/+}-seed$seed"
+  dir="$OUT/$name"
+  if [ ! -f "$dir/row.txt" ]; then
+    if [ -f "$dir/checkpoint.pt" ]; then
+      args=(--resume "$dir" --steps "$steps")
+    elif [ -d "$dir" ]; then
+      echo "$dir has no checkpoint to resume (stopped before its first); move it aside to start the row again"
+      return 1
+    else
+      args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
+      if [ -n "$THREADS" ]; then args+=(--threads "$THREADS"); fi
+    fi
+    commit=$(trainer_commit)
+    echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"
+    if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1; then
+      echo "   $name stopped or failed, see $OUT/$name.log"; return 1
+    fi
+    finish "$dir" "$target" "$commit"
+    echo "   $name $(grep wall_seconds "$dir/row.txt")"
+  fi
+  if [ "$target" = battle ] && [ ! -f "$dir/eval.csv" ]; then
+    echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
+    rm -f "$dir/eval.csv.tmp"
+    if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
+        --out "$dir/eval.csv.tmp" > "$dir/eval.txt" 2>&1; then
+      echo "   $name: evaluation stopped or failed, see $dir/eval.txt"; return 1
+    fi
+    mv "$dir/eval.csv.tmp" "$dir/eval.csv"
+  fi
+}
+
+# JOBS rows at once, each in its own folder with its own log; with JOBS=1 the first failure stops the grid.
+failed=0 running=0
 for row in $GRID; do
   IFS=: read -r target subtasks steps seeds <<< "$row"
   row_seeds=${seeds:-$SEEDS}
   for seed in ${row_seeds//,/ }; do
-    name="$target+${subtasks//,/+}-seed$seed"
-    dir="$OUT/$name"
-    if [ ! -f "$dir/row.txt" ]; then
-      if [ -f "$dir/checkpoint.pt" ]; then
-        args=(--resume "$dir" --steps "$steps")
-      elif [ -d "$dir" ]; then
-        echo "$dir has no checkpoint to resume (stopped before its first); move it aside to start the row again"
-        exit 1
-      else
-        args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
-        if [ -n "$THREADS" ]; then args+=(--threads "$THREADS"); fi
-      fi
-      commit=$(trainer_commit)
-      echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"
-      if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1; then
-        echo "   stopped or failed, see $OUT/$name.log"; exit 1
-      fi
-      finish "$dir" "$target" "$commit"
-      echo "   $(grep wall_seconds "$dir/row.txt")"
+    if [ "$JOBS" -eq 1 ]; then
+      run_row "$target" "$subtasks" "$steps" "$seed" || exit 1
+      continue
     fi
-    if [ "$target" = battle ] && [ ! -f "$dir/eval.csv" ]; then
-      echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
-      rm -f "$dir/eval.csv.tmp"
-      if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
-          --out "$dir/eval.csv.tmp" > "$dir/eval.txt" 2>&1; then
-        echo "   evaluation stopped or failed, see $dir/eval.txt"; exit 1
-      fi
-      mv "$dir/eval.csv.tmp" "$dir/eval.csv"
+    if [ "$running" -ge "$JOBS" ]; then
+      wait -n || failed=1
+      running=$((running - 1))
     fi
+    run_row "$target" "$subtasks" "$steps" "$seed" &
+    running=$((running + 1))
   done
 done
+while [ "$running" -gt 0 ]; do
+  wait -n || failed=1
+  running=$((running - 1))
+done
+if [ "$failed" -ne 0 ]; then echo "some rows stopped or failed (see above); the report waits for them"; exit 1; fi
 python results/paper/report.py "$OUT"
