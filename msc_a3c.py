@@ -64,7 +64,7 @@ LSTM_SIZE = 256
 GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice; see README)
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
-STEPS_PER_CORE = 550           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
+STEPS_PER_CORE = 570           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
@@ -80,6 +80,7 @@ RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower s
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
 PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
+ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
 
@@ -200,6 +201,7 @@ class DoomTask:
         game.set_seed(int(seed) % (2 ** 31))
         make_engine_folder()
         game.init()
+        register_engine(game)
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
         self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
@@ -599,19 +601,106 @@ def checked_gradient(run, thread_id, task, grads):
     return None
 
 
-def kill_engines():
-    """Kill this process's child processes (the vizdoom engines), which outlive a parent that exits at once."""
+def engine_pid(instance_id):
+    """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
+    helper thread of ViZDoom's, so every thread's children are searched), or None."""
+    for pid in engine_children():
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if instance_id.encode() in f.read().split(b"\0"):
+                    return pid
+        except OSError:
+            pass
+    return None
+
+
+def engine_children():
+    """This process's child processes that are vizdoom engines (not the engine cleaner)."""
+    pids = []
     for children in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
         try:
             with open(children) as f:
-                pids = [int(p) for p in f.read().split()]
+                pids += [int(p) for p in f.read().split()]
         except OSError:
-            continue
-        for pid in pids:
+            pass
+    return [pid for pid in pids if process_name(pid) == "vizdoom"]
+
+
+def process_name(pid):
+    try:
+        with open(f"/proc/{pid}/comm") as f:
+            return f.read().strip()
+    except OSError:                        # gone
+        return None
+
+
+def start_time(pid):
+    """A process's start time (clock ticks since boot), which tells it apart from a later one with its pid."""
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rpartition(")")[2].split()[19]
+
+
+def start_engine_cleaner():
+    """Fork the engine cleaner (Linux) and return the pipe's end to which register_engine writes."""
+    read, write = os.pipe()
+    if os.fork() == 0:                     # the cleaner: plain Python only, no torch, no threads
+        os.close(write)
+        try:
+            engine_cleaner(read)
+        finally:
+            os._exit(0)
+    os.close(read)
+    return write
+
+
+def engine_cleaner(pipe):
+    """Wait until the pipe from the trainer closes, however it died, then SIGKILL the engines it registered that
+    still run (the same pid, start time and name) and remove their shared-memory files.
+
+    In a session of its own and deaf to Ctrl-C and SIGTERM, so that what stops the trainer's group leaves it to
+    clean up after it; on an ordinary exit the engines are closed already and there is nothing to do.
+    """
+    os.setsid()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    data = b""
+    while chunk := os.read(pipe, 4096):
+        data += chunk
+    engines = [line.split() for line in data.decode().splitlines()]
+    for pid, started, _ in engines:
+        try:
+            if process_name(pid) == "vizdoom" and start_time(pid) == started:
+                os.kill(int(pid), signal.SIGKILL)
+        except OSError:                    # gone already
+            pass
+    for _, _, instance_id in engines:      # ViZDoom's shared memory and its two message queues
+        for kind in ("SM", "MQCtr", "MQDoom"):
             try:
-                os.kill(pid, signal.SIGKILL)
+                os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
             except OSError:
                 pass
+
+
+def register_engine(game):
+    """Tell the engine cleaner (if main started one) about the engine `game` has just started."""
+    if ENGINE_CLEANER is None:
+        return
+    instance_id = game.get_instance_id()
+    pid = engine_pid(instance_id)
+    try:
+        line = f"{pid} {start_time(pid) if pid else 0} {instance_id}\n"
+    except OSError:                        # the engine died at once: nothing to clean but its files
+        line = f"{pid} 0 {instance_id}\n"
+    os.write(ENGINE_CLEANER, line.encode())   # one write under PIPE_BUF: atomic among threads
+
+
+def kill_engines():
+    """Kill this process's child processes (the vizdoom engines), which outlive a parent that exits at once."""
+    for pid in engine_children():
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
 
 
 def leave_cleanly(signum, _frame):
@@ -1264,6 +1353,9 @@ def main(argv=None):
         except OSError as error:
             fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
                  f"there ({error.strerror}); run from a writable folder")
+        global ENGINE_CLEANER
+        if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
+            ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
     if args.eval:
         evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
                          args.out or "evaluation.csv", args.record)

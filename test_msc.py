@@ -737,6 +737,67 @@ def test_killed_engine_is_restarted_and_the_run_goes_on(tmp_path):
     assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
 
 
+def shared_memory_of(engines):
+    """The /dev/shm files of these engines: ViZDoom's shared memory and two message queues per engine, named
+    after the +viz_instance_id of its command line."""
+    files = []
+    for pid in engines:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            words = f.read().split(b"\0")
+        instance_id = words[words.index(b"+viz_instance_id") + 1].decode()
+        files += [f"/dev/shm/ViZDoom{kind}{instance_id}" for kind in ("SM", "MQCtr", "MQDoom")]
+    return files
+
+
+HARD_DEATH = {"SIGKILL": lambda proc: proc.send_signal(signal.SIGKILL),
+              "segfault": lambda proc: proc.send_signal(signal.SIGSEGV),   # Python's default: die at once
+              "os._exit": None}                                              # the trainer calls it itself
+
+
+@pytest.mark.parametrize("command, death", [("train", "SIGKILL"), ("train", "segfault"), ("train", "os._exit"),
+                                            ("eval", "SIGKILL"), ("benchmark", "SIGKILL")])
+def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, death):
+    args = {"train": ["--target", "s", "--subtasks", "none", "--threads", "2", "--steps", "100000000",
+                      "--run-dir", str(tmp_path / "run")],
+            "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
+                     "--episodes", "1000", "--out", str(tmp_path / "table.csv")],
+            "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
+    if death == "os._exit":                   # a crash of the trainer's own making, 8 s after its start
+        argv = [sys.executable, "-c", "import os, sys, threading; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
+                "threading.Timer(8, os._exit, (3,)).start(); sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
+    else:
+        argv = [sys.executable, os.path.join(HERE, "msc_a3c.py"), *args]
+    bystander = battle_game()                 # another program's engine: it must be left alone
+    bystanders = engine_pids(os.getpid())
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    try:
+        wanted, deadline = 1 if command == "eval" else 2, time.time() + 60
+        while time.time() < deadline:                 # its engines up, with their files
+            engines = engine_pids(proc.pid)
+            files = shared_memory_of(engines)
+            if len(engines) == wanted and all(os.path.exists(f) for f in files):
+                break
+            time.sleep(0.2)
+        assert len(engines) == wanted and all(os.path.exists(f) for f in files), (engines, files)
+        if HARD_DEATH[death]:
+            time.sleep(2)
+            HARD_DEATH[death](proc)
+        proc.wait(30)
+        died = time.time()
+        assert proc.returncode == {"SIGKILL": -9, "segfault": -11, "os._exit": 3}[death]
+        assert not surviving(engines, wait=10.0), "an engine outlived its trainer"
+        while any(os.path.exists(f) for f in files) and time.time() - died < 10:
+            time.sleep(0.1)
+        assert not [f for f in files if os.path.exists(f)], "shared memory outlived the trainer"
+        assert surviving(bystanders, wait=0) == bystanders and all(os.path.exists(f)
+                                                                    for f in shared_memory_of(bystanders))
+    finally:
+        if proc.poll() is None:                   # a failed check: leave no trainer behind
+            proc.kill()
+            proc.wait()
+        bystander.close()
+
+
 # ---------------------------------------------------------------------------
 # The Battle map
 # ---------------------------------------------------------------------------
