@@ -6,6 +6,7 @@
 #   GRID="battle:c,cn,s:1000000:1" bash experiments.sh   # some rows
 #   OUT=results/paper/controls THREADS=8 GRID="battle:none:1000000:1" bash experiments.sh   # a control
 #   JOBS=4 bash experiments.sh                           # four rows at once, on a many-core machine
+#   TASK_OPTIONS="dtc=my/defend.cfg:0.1" GRID="dtc:s:100000:1" bash experiments.sh   # a task of your own
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
@@ -18,6 +19,7 @@ EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
 EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
 THREADS=${THREADS:-}          # worker threads of a new row; empty: the trainer's default, 16
 JOBS=${JOBS:-1}               # rows trained at once (several on a machine with many cores; README, Throughput)
+TASK_OPTIONS=${TASK_OPTIONS:-}  # tasks of your own for new rows: words NAME=PATH.cfg[:SCALE], each one --task
 case "$JOBS" in ''|*[!0-9]*|0) echo "JOBS must be a positive integer, not '$JOBS'"; exit 2;; esac
 # Table 1 and Figure 4: Battle alone and with c, cn, s; Figure 6: cn alone, with c, with s;
 # Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
@@ -63,6 +65,7 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     else
       args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
       if [ -n "$THREADS" ]; then args+=(--threads "$THREADS"); fi
+      for task in $TASK_OPTIONS; do args+=(--task "$task"); done
     fi
     commit=$(trainer_commit)
     echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"

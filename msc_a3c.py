@@ -20,11 +20,14 @@ import csv
 import ctypes
 import functools
 import glob
+import hashlib
 import json
 import math
+import re
 import resource
 import signal
 import sys
+import tempfile
 import threading
 import time
 import types
@@ -134,32 +137,101 @@ def a3c_loss(logits, values, actions, returns, beta=BETA):
 # ---------------------------------------------------------------------------
 # 3.2 Curriculum design: the target task and its subtasks (tasks of 4.1)
 # ---------------------------------------------------------------------------
-# wad: a map shipped with ViZDoom (found under vizdoom.scenarios_path) or, for battle,
-# the project's own. Buttons and timeouts live in each scenarios/<task>.cfg; n_actions
-# repeats the button count so a model can be built without starting a game. curve: what
-# --plot draws (c and cn: survival, since their reward holds the medkit bonus).
-TASKS = {
-    "battle": dict(title="Battle", cfg="battle.cfg", wad=os.path.join(SCENARIOS, "battle.wad"),
-                   maps=tuple(f"MAP{i:02d}" for i in range(1, 9)), n_actions=6, reward_scale=1.0,
-                   measures=("health", "kills", "items"), curve="reward"),
-    "c": dict(title="Collect Medkits", cfg="c.cfg", wad="health_gathering.wad",
-              maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+# A task is a ViZDoom config file: its map (doom_scenario_path), buttons (the head's actions),
+# timeout and rewards. TASKS adds what a cfg cannot say: a title, the maps of random starts, the
+# reward scale, the measures logged and drawn (curve: c and cn by survival, since their reward holds
+# the medkit bonus). --task NAME=PATH.cfg[:SCALE] defines more (define_task).
+BUILT_IN = {
+    "battle": dict(title="Battle", cfg="battle.cfg", maps=tuple(f"MAP{i:02d}" for i in range(1, 9)),
+                   reward_scale=1.0, measures=("health", "kills", "items"), curve="reward"),
+    "c": dict(title="Collect Medkits", cfg="c.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
               measures=("health", "medkits"), curve="length"),
-    "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", wad="health_gathering_supreme.wad",
-               maps=("MAP01",), n_actions=3, reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+    "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
                measures=("health", "medkits"), curve="length"),
-    "s": dict(title="Shoot", cfg="s.cfg", wad="basic.wad",
-              maps=("MAP01",), n_actions=6, reward_scale=0.01, measures=("kills",), curve="reward"),
+    "s": dict(title="Shoot", cfg="s.cfg", reward_scale=0.01, measures=("kills",), curve="reward"),
 }
 MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # medkits: DoomTask counts
 
 
-def wad_path(task):
-    """Where the task's map is: ViZDoom's scenarios folder, or the project's own file."""
-    wad = TASKS[task]["wad"]
-    if os.path.isabs(wad):
-        return wad
-    return os.path.join(vizdoom.scenarios_path, wad)
+def read_cfg(path):
+    """What a ViZDoom config says of its task, read without starting a game: its path, map file (or None),
+    map name and button count; a ValueError if ViZDoom cannot read it."""
+    game = vizdoom.DoomGame()
+    with tempfile.TemporaryFile() as said:      # ViZDoom warns on its own stderr: caught for our one line
+        sys.stderr.flush()
+        stderr = os.dup(2)
+        os.dup2(said.fileno(), 2)
+        try:
+            loaded = game.load_config(path)
+        except vizdoom.FileDoesNotExistException:
+            loaded = None
+        finally:
+            os.dup2(stderr, 2)
+            os.close(stderr)
+        said.seek(0)
+        warning = " ".join(said.read().decode(errors="replace").split())
+    if loaded is None:
+        raise ValueError(f"{path} not found")
+    if not loaded:
+        detail = warning.split('". ', 1)[-1]        # after 'WARNING! Loading config from: "PATH".'
+        raise ValueError(f"ViZDoom cannot load {path}: {detail}")
+    # ViZDoom resolves doom_scenario_path against the cfg's folder; a bare name may also be a stock map.
+    wad = game.get_doom_scenario_path()
+    if wad and not os.path.isfile(wad):
+        stock = os.path.join(vizdoom.scenarios_path, os.path.basename(wad))
+        wad = stock if os.path.isfile(stock) else wad
+    return dict(cfg=os.path.abspath(path), wad=wad or None, doom_map=game.get_doom_map(),
+                n_actions=game.get_available_buttons_size())
+
+
+def file_digest(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def task_from_cfg(spec, path):
+    """A built-in task's full spec: `spec` (what a cfg cannot say) with what its cfg says; a cfg that cannot
+    be read leaves `broken`, which parse_tasks reports."""
+    try:
+        info = read_cfg(path)
+    except ValueError as error:
+        return {**spec, "cfg": path, "wad": None, "n_actions": 0, "maps": (), "broken": str(error)}
+    return {"maps": (info["doom_map"],), **spec, **info}
+
+
+TASKS = {name: task_from_cfg(spec, os.path.join(SCENARIOS, spec["cfg"])) for name, spec in BUILT_IN.items()}
+
+
+def define_task(name, cfg, scale=1.0, digests=None):
+    """--task NAME=PATH.cfg[:SCALE]: add the cfg's task to TASKS under `name`, measured by health, kills and
+    items (ViZDoom's counters: 0 on a map without monsters or counted items). digests: the cfg's and map's
+    sha256 that a run recorded, which they must still have. Returns what config.json keeps (task_defs)."""
+    info = read_cfg(cfg)
+    if info["wad"] is None or not os.path.isfile(info["wad"]):
+        raise ValueError(f"{cfg} names no map that exists (doom_scenario_path: {info['wad']})")
+    if info["n_actions"] == 0:
+        raise ValueError(f"{cfg} gives no available_buttons")
+    definition = dict(cfg=info["cfg"], scale=scale, cfg_sha256=file_digest(info["cfg"]),
+                      wad_sha256=file_digest(info["wad"]))
+    if digests is not None and (digests["cfg_sha256"], digests["wad_sha256"]) != (
+            definition["cfg_sha256"], definition["wad_sha256"]):
+        raise ValueError(f"{cfg} or its map {info['wad']} changed since the run defined task {name!r}")
+    TASKS[name] = dict(title=name, maps=(info["doom_map"],), reward_scale=scale, measures=tuple(MEASURE_VARIABLES),
+                       curve="reward", definition=definition, **info)
+    return definition
+
+
+def restore_tasks(config):
+    """Define again the tasks a run defined (its config's task_defs), checking their files; exit 2 if not."""
+    for name, definition in config.get("task_defs", {}).items():
+        if TASKS.get(name, {}).get("definition") == definition:
+            continue                                   # an earlier checkpoint of the same --eval defined it
+        if name in TASKS:
+            fail(f"task {name!r} is defined twice, differently, by the checkpoints given")
+        try:
+            define_task(name, definition["cfg"], definition["scale"], definition)
+        except ValueError as error:
+            fail(f"the run's task {name!r} cannot be played again: {error}")
 
 
 def pool_screen(screen: torch.Tensor) -> torch.Tensor:
@@ -192,8 +264,8 @@ class DoomTask:
         self.spec, self.medkit_bonus = TASKS[task], medkit_bonus
         self.rng = np.random.default_rng(seed)
         game = vizdoom.DoomGame()
-        game.load_config(os.path.join(SCENARIOS, self.spec["cfg"]))
-        game.set_doom_scenario_path(wad_path(task))
+        game.load_config(self.spec["cfg"])
+        game.set_doom_scenario_path(self.spec["wad"])
         game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
         game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
         game.set_window_visible(False)
@@ -749,10 +821,14 @@ def load_checkpoint(path):
         state = torch.load(path, map_location="cpu", weights_only=True)
         tasks = state["config"]["tasks"]
         missing = {"perception", *tasks} - set(state["params"])
-        if missing or set(tasks) - set(TASKS):
+        if missing:
             raise ValueError(f"it lacks {sorted(missing)}")
     except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
         fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
+    restore_tasks(state["config"])
+    unknown = set(tasks) - set(TASKS)
+    if unknown:
+        fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor defined)")
     return state
 
 
@@ -1029,6 +1105,11 @@ def seed_band(curves, smooth, points):
     return grid, ys.mean(0), ys.min(0), ys.max(0)
 
 
+def plotted(task):
+    """A task's title and curve for --plot; a run's --task, which --plot does not define again, by reward."""
+    return TASKS.get(task, dict(title=task, curve="reward"))
+
+
 def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
     """Each task's curve measure (moving average) against T_i: a panel per task of `tasks` (default all).
 
@@ -1047,7 +1128,7 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
             name += ", map rewards"
         for task in [t for t in config["tasks"] if tasks is None or t in tasks]:
-            curve = TASKS[task]["curve"]
+            curve = plotted(task)["curve"]
             episodes = sorted((int(r["T_i"]), float(r[curve])) for r in rows if r["task"] == task)
             if len(episodes) >= 2:
                 groups.setdefault(task, {}).setdefault(name, []).append((config["seed"], np.array(episodes)))
@@ -1074,10 +1155,10 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
             line, = ax.plot(grid, mean, label=f"{name}, seed{'s' * (len(runs) > 1)} {seeds}{band}")
             if len(runs) > 1:
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
-        ax.set_title(f"{TASKS[task]['title']} ({task})")
+        ax.set_title(f"{plotted(task)['title']} ({task})")
         ax.set_xlabel("agent steps of the task (T_i)")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-        what = "episode length (agent steps)" if TASKS[task]["curve"] == "length" else "episode reward"
+        what = "episode length (agent steps)" if plotted(task)["curve"] == "length" else "episode reward"
         ax.set_ylabel(f"{what}, mean of {smooth}")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -1229,8 +1310,11 @@ def positive_float(text):
 def parse_args(argv):
     parser = argparse.ArgumentParser(description="Master-Slave Curriculum A3C on ViZDoom.")
     parser.error = fail   # one line and exit status 2, for every bad argument
-    parser.add_argument("--target", help=f"master task, one of {', '.join(TASKS)} (default battle)")
+    parser.add_argument("--target", help=f"master task: {', '.join(TASKS)} or a --task (default battle)")
     parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
+    parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE]",
+                        help="define a task from a ViZDoom config (its map, buttons, timeout, rewards), its "
+                             "reward times SCALE (default 1); repeatable")
     parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
@@ -1255,6 +1339,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if sum(x is not None for x in (args.eval, args.plot, args.benchmark, args.resume)) > 1:
         fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
+    if args.task and (args.eval or args.plot):
+        fail("--task defines a task to train; --eval and --plot take the runs' own definitions")
     if args.record is not None:
         if not args.eval or len(args.eval) != 1:
             fail("--record goes with --eval of one checkpoint")
@@ -1287,18 +1373,46 @@ def parse_tasks(target, subtasks_text, n_threads):
     if n_threads < 1 + len(subtasks):
         fail(f"--threads {n_threads} is fewer than the {1 + len(subtasks)} tasks; give at least one per task")
     for task in [target] + subtasks:
-        if not os.path.isfile(os.path.join(SCENARIOS, TASKS[task]["cfg"])):
-            fail(f"scenarios/{TASKS[task]['cfg']} is missing")
-        if os.path.isabs(TASKS[task]["wad"]) and not os.path.isfile(TASKS[task]["wad"]):
-            fail(f"task {task!r} needs {os.path.relpath(TASKS[task]['wad'], HERE)}, which is not built; "
-                 f"run python scenarios/make_battle.py")
+        if "broken" in TASKS[task]:
+            fail(f"task {task!r}: {TASKS[task]['broken']}")
+        if task == "battle" and not os.path.isfile(TASKS[task]["wad"] or ""):
+            fail(f"task 'battle' needs scenarios/battle.wad, which is not built; run python scenarios/make_battle.py")
     return subtasks
+
+
+def parse_task_options(texts):
+    """The --task NAME=PATH.cfg[:SCALE] options: each defined in TASKS (exit 2 on a bad one) -> definitions."""
+    definitions = {}
+    for text in texts:
+        name, equals, rest = text.partition("=")
+        if not equals or not name or not rest:
+            fail(f"--task {text!r}: expected NAME=PATH.cfg[:SCALE]")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            fail(f"--task {text!r}: a NAME of letters, digits, '_', '.' and '-' only")
+        if name in BUILT_IN or name in definitions:
+            fail(f"--task {name!r}: the name of {'a built-in task' if name in BUILT_IN else 'another --task'}; "
+                 f"choose another")
+        path, scale = rest, 1.0
+        head, colon, tail = rest.rpartition(":")
+        if colon and not tail.lower().endswith(".cfg"):
+            try:
+                path, scale = head, positive_float(tail)
+            except argparse.ArgumentTypeError as error:
+                fail(f"--task {text!r}: SCALE: {error}")
+        if not os.path.isfile(path) or not os.access(path, os.R_OK):
+            fail(f"--task {name!r}: {path} is not a readable file")
+        try:
+            definitions[name] = define_task(name, path, scale)
+        except ValueError as error:
+            fail(f"--task {name!r}: {error}")
+    return definitions
 
 
 def make_config(args):
     """Every setting of a run, with the initial learning rates drawn from the run's seed (3.4)."""
     target = args.target or "battle"
     n_threads = args.threads or N_THREADS
+    definitions = parse_task_options(args.task)
     subtasks = parse_tasks(target, "c,cn,s" if args.subtasks is None else args.subtasks, n_threads)
     seed = 1 if args.seed is None else args.seed
     steps = args.steps or DEFAULT_STEPS
@@ -1315,11 +1429,14 @@ def make_config(args):
                 medkit_bonus={t: 0 if args.map_rewards else TASKS[t].get("medkit_bonus", 0) for t in tasks},
                 gamma=GAMMA, rmsprop_alpha=RMS_ALPHA, rmsprop_eps=RMS_EPS, beta=BETA, t_max=T_MAX,
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
-                reward_scale={t: TASKS[t]["reward_scale"] for t in tasks})
+                reward_scale={t: TASKS[t]["reward_scale"] for t in tasks},
+                task_defs={t: d for t, d in definitions.items() if t in tasks})
 
 
 def resume_config(args):
     """The checkpointed run's config, checked against any task options given, and its checkpoint."""
+    if args.task:
+        fail("--task cannot be given with --resume; the run keeps its own task definitions")
     state = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
     config = dict(state["config"])
     if args.target is not None and args.target != config["target"] or args.subtasks is not None and \

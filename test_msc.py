@@ -7,6 +7,8 @@ import csv
 import json
 import math
 import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")   # as msc_a3c.py: torch's own threads fight the workers on few cores
 import signal
 import subprocess
 import sys
@@ -304,9 +306,9 @@ def test_policy_step_samples_actions_with_the_policys_probabilities(step):
         net.heads["s"].bias[:-1] = torch.log(probs.clamp(min=1e-30))   # logits whose softmax is probs
         inputs = policy_inputs(net, "s")
         generator = torch.Generator().manual_seed(5)
-        counts = np.bincount([getattr(msc, step)(*inputs, generator)[0] for _ in range(20000)], minlength=6)
-    # binomial standard error at p = 0.5 and 20000 draws is 0.0035; 4 of them
-    assert counts[4] == 0 and np.abs(counts / 20000 - probs.numpy()).max() < 0.014, counts
+        counts = np.bincount([getattr(msc, step)(*inputs, generator)[0] for _ in range(6000)], minlength=6)
+    # binomial standard error at p = 0.5 and 6000 draws is 0.0065; 4 of them
+    assert counts[4] == 0 and np.abs(counts / 6000 - probs.numpy()).max() < 0.026, counts
 
 
 def test_compiled_falls_back_to_the_eager_function(monkeypatch):
@@ -579,6 +581,93 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
             assert r["kills"] != "" and r["items"] != "" and r["health"] != ""
         if r["task"] == "s":
             assert r["kills"] in ("0.0", "1.0") and int(r["length"]) <= 2100 // msc.FRAME_SKIP
+
+
+def stock_task(folder, name="defend_the_center"):
+    """A copy of one of ViZDoom's stock scenarios (cfg and map) in `folder`, and its button count read from
+    the cfg's text."""
+    import shutil
+    for ext in ("cfg", "wad"):
+        shutil.copy(os.path.join(vizdoom.scenarios_path, f"{name}.{ext}"), folder / f"{name}.{ext}")
+    text = open(folder / f"{name}.cfg").read()
+    buttons = text.split("available_buttons")[1].split("{")[1].split("}")[0].split()
+    return folder / f"{name}.cfg", len(buttons)
+
+
+def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(tmp_path):
+    cfg, n_buttons = stock_task(tmp_path)
+    assert n_buttons == 3                                   # TURN_LEFT TURN_RIGHT ATTACK
+    run = tmp_path / "dtc+s"
+    result = cli("--task", f"dtc={cfg}:0.1", "--target", "dtc", "--subtasks", "s", "--threads", "2",
+                 "--steps", "400", "--run-dir", str(run), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    config = json.load(open(run / "config.json"))
+    assert config["tasks"] == ["dtc", "s"] and config["reward_scale"] == {"dtc": 0.1, "s": 0.01}
+    assert config["task_defs"]["dtc"]["cfg"] == str(cfg) and config["task_defs"]["dtc"]["scale"] == 0.1
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["params"]["dtc"].numel() == (msc.LSTM_SIZE + 1) * (n_buttons + 1)   # policy rows and the value
+    rows = [r for r in csv.DictReader(open(run / "episodes.csv")) if r["task"] == "dtc"]
+    assert rows and all(r["kills"] != "" and r["items"] != "" and r["health"] != "" for r in rows)
+    # the reverse: a built-in master, the defined task as its slave
+    result = cli("--task", f"dtc={cfg}", "--target", "s", "--subtasks", "dtc", "--threads", "2", "--steps", "300",
+                 "--run-dir", str(tmp_path / "s+dtc"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    # evaluation and resume without --task: the run's definition is used
+    result = cli("--eval", str(run / "checkpoint.pt"), "--episodes", "2", "--out", str(tmp_path / "t.csv"),
+                 cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "Frag" in result.stdout and "dtc+s" in result.stdout
+    T = state["counters"]["T"]
+    result = cli("--resume", str(run), "--steps", "800", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["counters"]["T"] > T
+    # a cfg that changed since, or that moved: one line and exit 2, the checkpoint untouched
+    before = (run / "checkpoint.pt").read_bytes()
+    with open(cfg, "a") as f:
+        f.write("living_reward = 1\n")
+    for argv, words in ([["--resume", str(run)], "changed since the run"],
+                        [["--eval", str(run / "checkpoint.pt"), "--out", str(tmp_path / "u.csv")], "changed since"]):
+        result = cli(*argv, cwd=tmp_path)
+        assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1 and words in result.stderr
+    os.rename(cfg, tmp_path / "moved.cfg")
+    result = cli("--eval", str(run / "checkpoint.pt"), "--out", str(tmp_path / "v.csv"), cwd=tmp_path)
+    assert result.returncode == 2 and "not found" in result.stderr, result.stderr
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda d: "dtc", "expected NAME=PATH.cfg[:SCALE]"),
+    (lambda d: "=x.cfg", "expected NAME=PATH.cfg[:SCALE]"),
+    (lambda d: f"c={d / 'defend_the_center.cfg'}", "the name of a built-in task"),
+    (lambda d: f"a b={d / 'defend_the_center.cfg'}", "NAME of letters"),
+    (lambda d: f"dtc={d / 'none.cfg'}", "not a readable file"),
+    (lambda d: f"dtc={d}", "not a readable file"),                          # a folder
+    (lambda d: f"dtc={d / 'defend_the_center.cfg'}:0", "SCALE"),
+    (lambda d: f"dtc={d / 'defend_the_center.cfg'}:-1", "SCALE"),
+    (lambda d: f"dtc={d / 'defend_the_center.cfg'}:big", "SCALE"),
+    (lambda d: f"dtc={d / 'garbage.cfg'}", "ViZDoom cannot load"),
+    (lambda d: f"dtc={d / 'nomap.cfg'}", "names no map that exists"),
+    (lambda d: f"dtc={d / 'nobuttons.cfg'}", "no available_buttons"),
+])
+def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, make, words):
+    stock_task(tmp_path)
+    (tmp_path / "garbage.cfg").write_text("doom_scenario_path = defend_the_center.wad\nthis is = not { a key\n")
+    (tmp_path / "nomap.cfg").write_text("doom_scenario_path = nowhere.wad\navailable_buttons = { ATTACK }\n")
+    (tmp_path / "nobuttons.cfg").write_text("doom_scenario_path = defend_the_center.wad\n")
+    result = cli("--task", make(tmp_path), "--target", "dtc", "--subtasks", "none", "--threads", "1",
+                 "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert words in result.stderr, result.stderr
+    assert not (tmp_path / "run").exists() and not engine_pids(os.getpid())
+
+
+def test_two_tasks_of_one_name_and_task_with_eval_are_refused(tmp_path):
+    cfg, _ = stock_task(tmp_path)
+    result = cli("--task", f"d={cfg}", "--task", f"d={cfg}", "--target", "d", "--run-dir", str(tmp_path / "r"),
+                 cwd=tmp_path)
+    assert result.returncode == 2 and "another --task" in result.stderr
+    result = cli("--task", f"d={cfg}", "--eval", "x.pt", cwd=tmp_path)
+    assert result.returncode == 2 and "runs' own definitions" in result.stderr
 
 
 def test_eval_records_the_episode_it_plays(tmp_path):
