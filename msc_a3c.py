@@ -339,9 +339,7 @@ def policy_step(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: L
     """One acting step: perception network, then the head's policy, then a_t ~ pi(. | s_t) -> (a_t, h, c)."""
     h, c = torch.lstm_cell(cnn_features(frames, convs), [h, c], lstm[0], lstm[1], lstm[2], lstm[3])
     logits = F.linear(h, head[0][:-1], head[1][:-1])            # the policy rows of the decision network
-    cdf = torch.softmax(logits, 1)[0].cumsum(0)
-    u = torch.rand(1, generator=generator)                      # a_t: the first action whose cumulative
-    return int((cdf < u * cdf[-1]).sum()), h, c                 # probability exceeds u ~ U(0, 1)
+    return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), h, c
 
 
 POLICY_STEP = compiled(policy_step)
