@@ -1374,7 +1374,7 @@ def parse_tasks(target, subtasks_text, n_threads):
         if "broken" in TASKS[task]:
             fail(f"task {task!r}: {TASKS[task]['broken']}")
         if task == "battle" and not os.path.isfile(TASKS[task]["wad"] or ""):
-            fail(f"task 'battle' needs scenarios/battle.wad, which is not built; run python scenarios/make_battle.py")
+            fail("task 'battle' needs scenarios/battle.wad, which is not built; run python scenarios/make_battle.py")
     return subtasks
 
 
