@@ -617,6 +617,8 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
                  cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "Frag" in result.stdout and "dtc+s" in result.stdout
+    result = cli("--plot", str(run), "--out", str(tmp_path / "curves.png"), cwd=tmp_path)
+    assert result.returncode == 0 and (tmp_path / "curves.png").stat().st_size > 0, result.stderr
     T = state["counters"]["T"]
     result = cli("--resume", str(run), "--steps", "800", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
