@@ -123,7 +123,8 @@ def n_step_returns(rewards, bootstrap, gamma=GAMMA):
     return returns
 
 
-def a3c_loss(logits, values, actions, returns, beta=BETA):
+def a3c_loss(logits: torch.Tensor, values: torch.Tensor, actions: torch.Tensor, returns: torch.Tensor,
+             beta: float = BETA) -> torch.Tensor:
     """A loss whose descent is the ascent of eq. (2)-(3) plus the descent of eq. (4), summed over a rollout."""
     log_pi = F.log_softmax(logits, dim=1)
     entropy = -(log_pi.exp() * log_pi).sum(1)                          # H(pi(s_t))
@@ -132,6 +133,9 @@ def a3c_loss(logits, values, actions, returns, beta=BETA):
     policy_loss = -(log_pi_a * advantage).sum() - beta * entropy.sum()  # eq. (2), (3)
     value_loss = 0.5 * (returns - values).pow(2).sum()                 # eq. (4)
     return policy_loss + value_loss
+
+
+A3C_LOSS = compiled(a3c_loss)
 
 
 # ---------------------------------------------------------------------------
@@ -345,9 +349,24 @@ def policy_step(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: L
 POLICY_STEP = compiled(policy_step)
 
 
+def rollout_outputs(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: List[torch.Tensor],
+                    lstm: List[torch.Tensor], head: List[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The perception network over a rollout's frames (n, 4, H, W) from the LSTM state (h, c) at its start,
+    then the head's decision network -> (policy logits (n, actions), values (n,)). One nn.LSTM call."""
+    features = cnn_features(frames, convs).unsqueeze(1)
+    out, _, _ = torch.lstm(features, [h.unsqueeze(0), c.unsqueeze(0)], lstm, True, 1, 0.0, True, False, False)
+    out = F.linear(out[:, 0], head[0], head[1])
+    return out[:, :-1], out[:, -1]
+
+
+ROLLOUT_OUTPUTS = compiled(rollout_outputs)
+
+
 def compiled_path():
     """What the run prints: which path acting and pooling take."""
-    if POLICY_STEP is policy_step or POOL_SCREEN is pool_screen:
+    if any(fn is plain for fn, plain in ((POLICY_STEP, policy_step), (POOL_SCREEN, pool_screen),
+                                         (ROLLOUT_OUTPUTS, rollout_outputs), (A3C_LOSS, a3c_loss),
+                                         (RMSPROP_STEP, rmsprop_step), (FLAT_GRADIENT, flat_gradient))):
         return "acting: eager (this torch cannot compile it with TorchScript)"
     return "acting: TorchScript"
 
@@ -398,17 +417,6 @@ class MasterSlaveNet(nn.Module):
         """One step of the perception network: frames (1, 4, H, W) and LSTM state (h, c) -> new (h, c)."""
         return torch.lstm_cell(self.cnn(frames), state, *self.lstm_params)
 
-    def perceive_rollout(self, frames, state):
-        """The perception network over a rollout (n, 4, H, W) from the LSTM state at its start -> h (n, 256)."""
-        h, c = state
-        out, _ = self.lstm(self.cnn(frames)[:, None], (h[None], c[None]))
-        return out[:, 0]
-
-    def decide(self, h, task):
-        """Decision network of `task`: (policy logits, value)."""
-        head = self.heads[task]
-        out = F.linear(h, head.weight, head.bias)
-        return out[:, :-1], out[:, -1]
 
 
 def zero_state():
@@ -444,6 +452,15 @@ def parameter_groups(net):
 # ---------------------------------------------------------------------------
 # 3.4 Asynchronous learning strategy
 # ---------------------------------------------------------------------------
+def rmsprop_step(theta: torch.Tensor, g: torch.Tensor, d: torch.Tensor, lr: float, alpha: float, eps: float):
+    """One non-centred RMSProp step on theta, in place, with its running mean of squares g."""
+    g.mul_(alpha).addcmul_(d, d, value=1.0 - alpha)   # eq. (5)
+    theta.addcdiv_(d, g.add(eps).sqrt_(), value=-lr)  # eq. (6)
+
+
+RMSPROP_STEP = compiled(rmsprop_step)
+
+
 class SharedRMSProp:
     """Non-centred RMSProp of eq. (5)-(6); its statistics g are shared by all threads, lock-free."""
 
@@ -453,8 +470,7 @@ class SharedRMSProp:
 
     def step(self, grads, lr):
         for theta, g, d in zip(self.params, self.g, grads):
-            g.mul_(self.alpha).addcmul_(d, d, value=1.0 - self.alpha)   # eq. (5)
-            theta.addcdiv_(d, g.add(self.eps).sqrt_(), value=-lr)       # eq. (6)
+            RMSPROP_STEP(theta, g, d, lr, self.alpha, self.eps)
 
 
 def anneal(initial, counter, threshold, final=LR_FINAL):
@@ -521,11 +537,11 @@ def actor_learner(run, thread_id, task, game, generator):
             # the state saved at t_start. Same theta' throughout, so the same gradient as keeping the acting
             # graph. A non-terminal s_t rides along for R.
             m = n if done else n + 1
-            logits, values = local.net.decide(local.net.perceive_rollout(torch.from_numpy(frames[:m]), start_state),
-                                              task)
+            logits, values = ROLLOUT_OUTPUTS(torch.from_numpy(frames[:m]), *start_state, local.net.conv_params,
+                                             local.net.lstm_params, local.net.head_params[task])
             R = 0.0 if done else values[n].item()                     # R = 0 for terminal s_t, else V(s_t)
             returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # the backward loop R <- r_i + gamma R
-            loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
+            loss = A3C_LOSS(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
             grads = checked_gradient(run, thread_id, task, torch.autograd.grad(loss, local.params[task]))  # d theta
             if grads is not None:
                 d_perception, d_head = grads.split([local.flat["perception"].numel(), local.flat[task].numel()])
@@ -653,13 +669,21 @@ def worker(run, thread_id, task, loop=None):
             close_quietly(game)
 
 
+def flat_gradient(grads: List[torch.Tensor]) -> Tuple[torch.Tensor, float]:
+    """The gradients as one vector, and its norm."""
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    return flat, float(flat.norm())
+
+
+FLAT_GRADIENT = compiled(flat_gradient)
+
+
 def checked_gradient(run, thread_id, task, grads):
     """The rollout's gradient as one vector, scaled to a global norm of at most GRAD_CLIP; None if not finite.
 
     A non-finite gradient is never applied and is counted; MAX_BAD_UPDATES in a row in a thread stop the run.
     """
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    norm = flat.norm().item()
+    flat, norm = FLAT_GRADIENT(grads)
     if math.isfinite(norm):
         run.bad_in_a_row[thread_id] = 0
         return flat.mul_(GRAD_CLIP / norm) if norm > GRAD_CLIP else flat

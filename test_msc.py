@@ -18,6 +18,7 @@ import time
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 import vizdoom
 
 import msc_a3c as msc
@@ -90,11 +91,12 @@ def test_n_step_returns_bootstrapped_and_terminal():
     assert np.allclose(msc.n_step_returns([1.0, -1.0], 0.0, gamma=0.99), [0.01, -1.0])
 
 
-def test_a3c_loss_gradient_matches_hand_computation():
+@pytest.mark.parametrize("loss_fn", ["A3C_LOSS", "a3c_loss"])        # compiled, and its eager twin
+def test_a3c_loss_gradient_matches_hand_computation(loss_fn):
     # One step, two actions, logits (0, ln 3): pi = (1/4, 3/4); action 1; R = 2, V = 1.5.
     logits = torch.tensor([[0.0, math.log(3.0)]], requires_grad=True)
     value = torch.tensor([1.5], requires_grad=True)
-    loss = msc.a3c_loss(logits, value, torch.tensor([1]), torch.tensor([2.0]), beta=0.01)
+    loss = getattr(msc, loss_fn)(logits, value, torch.tensor([1]), torch.tensor([2.0]), beta=0.01)
     loss.backward()
     p = [0.25, 0.75]
     H = -(p[0] * math.log(p[0]) + p[1] * math.log(p[1]))
@@ -106,10 +108,11 @@ def test_a3c_loss_gradient_matches_hand_computation():
     assert value.grad.item() == pytest.approx(1.5 - 2.0)        # eq. (4): d 0.5 (R - V)^2 / dV = V - R
 
 
-def test_a3c_loss_sums_over_the_rollout():
+@pytest.mark.parametrize("loss_fn", ["A3C_LOSS", "a3c_loss"])
+def test_a3c_loss_sums_over_the_rollout(loss_fn):
     logits = torch.zeros(3, 2, requires_grad=True)
     values = torch.zeros(3, requires_grad=True)
-    msc.a3c_loss(logits, values, torch.tensor([0, 0, 1]), torch.tensor([1.0, 2.0, 3.0]), beta=0.0).backward()
+    getattr(msc, loss_fn)(logits, values, torch.tensor([0, 0, 1]), torch.tensor([1.0, 2.0, 3.0]), beta=0.0).backward()
     assert values.grad.tolist() == [-1.0, -2.0, -3.0]
     assert np.allclose(logits.grad.numpy(), [[-0.5, 0.5], [-1.0, 1.0], [1.5, -1.5]])
 
@@ -117,7 +120,10 @@ def test_a3c_loss_sums_over_the_rollout():
 # ---------------------------------------------------------------------------
 # 3.4: shared RMSProp (eq. 5-6), annealing, LogUniform, thread split
 # ---------------------------------------------------------------------------
-def test_shared_rmsprop_two_steps_by_hand():
+@pytest.mark.parametrize("compiled_step", [True, False])
+def test_shared_rmsprop_two_steps_by_hand(compiled_step, monkeypatch):
+    if not compiled_step:
+        monkeypatch.setattr(msc, "RMSPROP_STEP", msc.rmsprop_step)
     theta = torch.tensor([1.0])
     opt = msc.SharedRMSProp([theta], alpha=0.99, eps=0.1)
     opt.step([torch.tensor([2.0])], lr=0.01)
@@ -259,18 +265,22 @@ def test_rollout_slots_never_exceed_their_number():
     assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2] and clashes == []
 
 
-def test_rollout_recompute_equals_acting_steps():
+@pytest.mark.parametrize("outputs", ["ROLLOUT_OUTPUTS", "rollout_outputs"])
+def test_rollout_recompute_equals_acting_steps(outputs):
     torch.manual_seed(0)
     net = msc.MasterSlaveNet({"s": 6})
     frames = torch.randint(0, 256, (7, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
     state = (torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE))
-    hs, hc = [], state
+    steps, hc = [], state
     with torch.no_grad():
-        for t in range(7):
+        for t in range(7):                           # one step at a time, as acting does
             hc = net.perceive(frames[t:t + 1], hc)
-            hs.append(hc[0])
-        batch = net.perceive_rollout(frames, state)
-    assert torch.allclose(torch.cat(hs), batch, atol=1e-5)
+            steps.append(F.linear(hc[0], net.heads["s"].weight, net.heads["s"].bias))
+        logits, values = getattr(msc, outputs)(frames, *state, net.conv_params, net.lstm_params,
+                                               net.head_params["s"])
+    steps = torch.cat(steps)
+    assert logits.shape == (7, 6) and values.shape == (7,)
+    assert torch.allclose(steps[:, :-1], logits, atol=1e-5) and torch.allclose(steps[:, -1], values, atol=1e-5)
 
 
 def policy_inputs(net, task):
@@ -295,6 +305,36 @@ def test_compiled_steps_are_torchscript_here_and_equal_their_eager_twins():
             assert torch.allclose(h1, h3, atol=1e-5) and torch.allclose(c1, c3, atol=1e-5)
     screen = torch.randint(0, 256, (msc.SCREEN_H, msc.SCREEN_W), dtype=torch.uint8)
     assert torch.equal(msc.POOL_SCREEN(screen), msc.pool_screen(screen))
+
+
+def test_compiled_update_is_torchscript_here_and_gives_the_eager_gradient_and_step():
+    for name in ("ROLLOUT_OUTPUTS", "A3C_LOSS", "FLAT_GRADIENT", "RMSPROP_STEP"):
+        assert isinstance(getattr(msc, name), torch.jit.ScriptFunction), name
+    torch.manual_seed(1)
+    net = msc.MasterSlaveNet({"s": 6})
+    params = net.perception() + list(net.heads["s"].parameters())
+    frames = torch.randint(0, 256, (6, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
+    h, c = torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE)
+    actions, returns = torch.tensor([0, 5, 2, 2, 1]), torch.tensor([1.0, -0.5, 0.0, 2.0, 0.3])
+    flats, norms = [], []
+    for outputs, loss_fn, flat_fn in ((msc.ROLLOUT_OUTPUTS, msc.A3C_LOSS, msc.FLAT_GRADIENT),
+                                      (msc.rollout_outputs, msc.a3c_loss, msc.flat_gradient)):
+        for _ in range(3):                           # TorchScript profiles its first calls, then optimises
+            logits, values = outputs(frames, h, c, net.conv_params, net.lstm_params, net.head_params["s"])
+            grads = torch.autograd.grad(loss_fn(logits[:5], values[:5], actions, returns), params)
+            flat, norm = flat_fn(list(grads))
+            flats.append(flat)
+            norms.append(norm)
+    assert all(torch.equal(flats[0], f) for f in flats) and len(set(norms)) == 1   # to the last bit
+    assert norms[0] == pytest.approx(float(torch.cat([g.reshape(-1) for g in grads]).norm()))
+    assert flats[0].numel() == sum(p.numel() for p in params) and norms[0] > 0
+    thetas = [torch.ones(3), torch.ones(3)]
+    gs = [torch.full((3,), 0.5), torch.full((3,), 0.5)]
+    d = torch.tensor([1.0, -2.0, 0.0])
+    msc.RMSPROP_STEP(thetas[0], gs[0], d, 0.1, 0.9, 0.01)
+    msc.rmsprop_step(thetas[1], gs[1], d, 0.1, 0.9, 0.01)
+    assert torch.equal(thetas[0], thetas[1]) and torch.equal(gs[0], gs[1])
+    assert gs[0].tolist() == pytest.approx([0.55, 0.85, 0.45])             # 0.9 * 0.5 + 0.1 * d^2
 
 
 @pytest.mark.parametrize("step", ["POLICY_STEP", "policy_step"])
@@ -454,8 +494,8 @@ def test_resume_refuses_other_tasks(tmp_path, capsys):
 def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
     config = tiny_config(tmp_path, "--steps", "100000")
     start = msc.build_shared(config["tasks"], config["seed"])[0]
-    real_loss = msc.a3c_loss
-    monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
+    real_loss = msc.A3C_LOSS
+    monkeypatch.setattr(msc, "A3C_LOSS", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
         msc.train(config, make_env=CueEnv, quiet=True)
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
