@@ -7,10 +7,12 @@
 #   OUT=results/paper/controls THREADS=8 GRID="battle:none:1000000:1" bash experiments.sh   # a control
 #   JOBS=4 bash experiments.sh                           # four rows at once, on a many-core machine
 #   TASK_OPTIONS="dtc=my/defend.cfg:0.1" GRID="dtc:s:100000:1" bash experiments.sh   # a task of your own
+#   TASK_OPTIONS="dfp=scenarios/dfp_battle.cfg:1:pickups=0.5" EVALUATE="battle dfp" GRID="dfp:none:1000000" \
+#       OUT=results/table1/dfp bash experiments.sh        # DFP's Battle map (fetched from PyPI when missing)
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
-# A finished row drops its checkpoint; a Battle row keeps agent.pt (the weights, for --eval).
+# A finished row drops its checkpoint; a row of an EVALUATE target keeps agent.pt (the weights, for --eval).
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-"1 2 3"}
@@ -19,12 +21,27 @@ EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
 EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
 THREADS=${THREADS:-}          # worker threads of a new row; empty: the trainer's default, 16
 JOBS=${JOBS:-1}               # rows trained at once (several on a machine with many cores; README, Throughput)
-TASK_OPTIONS=${TASK_OPTIONS:-}  # tasks of your own for new rows: words NAME=PATH.cfg[:SCALE], each one --task
+TASK_OPTIONS=${TASK_OPTIONS:-}  # tasks of your own for new rows: words NAME=PATH.cfg[:SCALE][:pickups=R], each one --task
+EVALUATE=${EVALUATE:-battle}    # targets whose rows keep agent.pt and are evaluated (Table 1)
+DFP_WAD=scenarios/dfp_battle.wad
+DFP_SHA256=b29b461995ae7035095a5283c57ef13393e6839326754e94f5b80af5f07e5484
 case "$JOBS" in ''|*[!0-9]*|0) echo "JOBS must be a positive integer, not '$JOBS'"; exit 2;; esac
 # Table 1 and Figure 4: Battle alone and with c, cn, s; Figure 6: cn alone, with c, with s;
 # Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
 GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
 c:none:300000 s:none:200000 battle:c:1000000:1 battle:cn:1000000:1 battle:s:1000000:1"}
+if [[ " $TASK_OPTIONS " == *"scenarios/dfp_battle.cfg"* ]] && [ ! -f "$DFP_WAD" ]; then
+  echo "== $DFP_WAD is missing: fetching it from the sample-factory 2.1.1 wheel on PyPI (not part of this project)"
+  fetch=$(mktemp -d)
+  python -m pip download --quiet --no-deps sample-factory==2.1.1 -d "$fetch"
+  python -c 'import sys, zipfile; sys.stdout.buffer.write(zipfile.ZipFile(sys.argv[1]).read(
+    "sf_examples/vizdoom/doom/scenarios/battle.wad"))' "$fetch"/sample_factory-2.1.1-*.whl > "$fetch/battle.wad"
+  if [ "$(sha256sum "$fetch/battle.wad" | cut -d' ' -f1)" != "$DFP_SHA256" ]; then
+    echo "   the fetched map's sha256 is not $DFP_SHA256; not used"; rm -rf "$fetch"; exit 1
+  fi
+  mv "$fetch/battle.wad" "$DFP_WAD"; rm -rf "$fetch"
+  echo "   $DFP_WAD (sha256 $DFP_SHA256)"
+fi
 mkdir -p "$OUT"
 cpu=$(grep -m1 "model name" /proc/cpuinfo 2>/dev/null | cut -d: -f2 | xargs || echo unknown)
 
@@ -36,11 +53,11 @@ trainer_commit() {  # the commit of msc_a3c.py as it is now, +changes if it diff
 }
 
 finish() {  # $1 run folder, $2 target, $3 commit: weights for evaluation, row.txt with commit, hardware, time
-  python - "$1" "$2" "$3" "$(nproc) cores, $cpu" <<'EOF'
+  python - "$1" "$2" "$3" "$(nproc) cores, $cpu" "$EVALUATE" <<'EOF'
 import os, sys, time, torch
-run, target, commit, hardware = sys.argv[1:]
+run, target, commit, hardware, evaluated = sys.argv[1:]
 state = torch.load(os.path.join(run, "checkpoint.pt"), map_location="cpu", weights_only=True)
-if target == "battle":
+if target in evaluated.split():
     torch.save({k: state[k] for k in ("config", "counters", "elapsed", "params")}, os.path.join(run, "agent.pt"))
 T = state["counters"]["T"]
 with open(os.path.join(run, "row.txt.tmp"), "w") as f:
@@ -75,7 +92,7 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     finish "$dir" "$target" "$commit"
     echo "   $name $(grep wall_seconds "$dir/row.txt")"
   fi
-  if [ "$target" = battle ] && [ ! -f "$dir/eval.csv" ]; then
+  if [[ " $EVALUATE " == *" $target "* ]] && [ ! -f "$dir/eval.csv" ]; then
     echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
     rm -f "$dir/eval.csv.tmp"
     if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \

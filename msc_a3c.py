@@ -144,17 +144,19 @@ A3C_LOSS = compiled(a3c_loss)
 # A task is a ViZDoom config file: its map (doom_scenario_path), buttons (the head's actions),
 # timeout and rewards. TASKS adds what a cfg cannot say: a title, the maps of random starts, the
 # reward scale, the measures logged and drawn (curve: c and cn by survival, since their reward holds
-# the medkit bonus). --task NAME=PATH.cfg[:SCALE] defines more (define_task).
+# the medkit bonus), and what counts as a pickup: a rise between steps of a game variable (c and cn:
+# health, i.e. a medkit). --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] defines more (define_task).
 BUILT_IN = {
     "battle": dict(title="Battle", cfg="battle.cfg", maps=tuple(f"MAP{i:02d}" for i in range(1, 9)),
                    reward_scale=1.0, measures=("health", "kills", "items"), curve="reward"),
     "c": dict(title="Collect Medkits", cfg="c.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-              measures=("health", "medkits"), curve="length"),
+              measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
     "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-               measures=("health", "medkits"), curve="length"),
+               measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
     "s": dict(title="Shoot", cfg="s.cfg", reward_scale=0.01, measures=("kills",), curve="reward"),
 }
-MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # medkits: DoomTask counts
+MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # pickups: DoomTask counts
+PICKUP_VARIABLES = ("HEALTH", "AMMO2")   # --task ...:pickups=R: a medkit raises health, a clip the bullets
 
 
 def read_cfg(path):
@@ -206,22 +208,24 @@ def task_from_cfg(spec, path):
 TASKS = {name: task_from_cfg(spec, os.path.join(SCENARIOS, spec["cfg"])) for name, spec in BUILT_IN.items()}
 
 
-def define_task(name, cfg, scale=1.0, digests=None):
-    """--task NAME=PATH.cfg[:SCALE]: add the cfg's task to TASKS under `name`, measured by health, kills and
-    items (ViZDoom's counters: 0 on a map without monsters or counted items). digests: the cfg's and map's
-    sha256 that a run recorded, which they must still have. Returns what config.json keeps (task_defs)."""
+def define_task(name, cfg, scale=1.0, digests=None, pickups=None):
+    """--task NAME=PATH.cfg[:SCALE][:pickups=REWARD]: add the cfg's task to TASKS under `name`, measured by
+    health, kills and items (ViZDoom's counters, 0 on a map without monsters or counted items; with pickups,
+    items are the rises of health or bullets, each paying REWARD raw). digests: the cfg's and map's sha256
+    that a run recorded, which they must still have. Returns what config.json keeps (task_defs)."""
     info = read_cfg(cfg)
     if info["wad"] is None or not os.path.isfile(info["wad"]):
         raise ValueError(f"{cfg} names no map that exists (doom_scenario_path: {info['wad']})")
     if info["n_actions"] == 0:
         raise ValueError(f"{cfg} gives no available_buttons")
     definition = dict(cfg=info["cfg"], scale=scale, cfg_sha256=file_digest(info["cfg"]),
-                      wad_sha256=file_digest(info["wad"]))
+                      wad_sha256=file_digest(info["wad"]), **({} if pickups is None else {"pickups": pickups}))
     if digests is not None and (digests["cfg_sha256"], digests["wad_sha256"]) != (
             definition["cfg_sha256"], definition["wad_sha256"]):
         raise ValueError(f"{cfg} or its map {info['wad']} changed since the run defined task {name!r}")
+    counting = {} if pickups is None else dict(pickups="items", pickup_variables=PICKUP_VARIABLES, pickup_reward=pickups)
     TASKS[name] = dict(title=name, maps=(info["doom_map"],), reward_scale=scale, measures=tuple(MEASURE_VARIABLES),
-                       curve="reward", definition=definition, **info)
+                       curve="reward", definition=definition, **counting, **info)
     return definition
 
 
@@ -233,7 +237,7 @@ def restore_tasks(config):
         if name in TASKS:
             fail(f"task {name!r} is defined twice, differently, by the checkpoints given")
         try:
-            define_task(name, definition["cfg"], definition["scale"], definition)
+            define_task(name, definition["cfg"], definition["scale"], definition, definition.get("pickups"))
         except ValueError as error:
             fail(f"the run's task {name!r} cannot be played again: {error}")
 
@@ -265,7 +269,8 @@ class DoomTask:
     """
 
     def __init__(self, task, seed, medkit_bonus=0):
-        self.spec, self.medkit_bonus = TASKS[task], medkit_bonus
+        self.spec = TASKS[task]
+        self.pickup_reward = medkit_bonus + self.spec.get("pickup_reward", 0)   # raw reward of each pickup
         self.rng = np.random.default_rng(seed)
         game = vizdoom.DoomGame()
         game.load_config(self.spec["cfg"])
@@ -280,9 +285,10 @@ class DoomTask:
         register_engine(game)
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
+        self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
         self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
-                          for m in self.spec["measures"] if m in MEASURE_VARIABLES}
-        self.counts_medkits = "medkits" in self.spec["measures"]
+                          for m in self.spec["measures"] if m in MEASURE_VARIABLES and m != self.counted}
+        self.rising = [getattr(vizdoom.GameVariable, v) for v in self.spec.get("pickup_variables", ())]
 
     def reset(self):
         """Start an episode (on a randomly chosen map name, for random starts) and return its first frame."""
@@ -291,19 +297,19 @@ class DoomTask:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
         self.game.new_episode()
         self.screen = self.game.get_state().screen_buffer
-        if self.counts_medkits:
-            self.medkits, self.health = 0, self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
+        if self.rising:
+            self.pickups, self.levels = 0, [self.game.get_game_variable(v) for v in self.rising]
         return preprocess(self.screen)
 
     def step(self, action):
         """Play one agent step: (reward, done, next frame or None when done)."""
         reward = self.game.make_action(self.buttons[action], FRAME_SKIP)
-        if self.counts_medkits:
-            health = self.game.get_game_variable(vizdoom.GameVariable.HEALTH)
-            if health > self.health:             # only a medkit raises health on these maps
-                self.medkits += 1
-                reward += self.medkit_bonus
-            self.health = health
+        if self.rising:
+            levels = [self.game.get_game_variable(v) for v in self.rising]
+            if any(now > before for now, before in zip(levels, self.levels)):   # only a pickup raises them
+                self.pickups += 1
+                reward += self.pickup_reward
+            self.levels = levels
         if self.game.is_episode_finished():
             return reward, True, None
         self.screen = self.game.get_state().screen_buffer   # the full screen, kept for --record
@@ -312,8 +318,8 @@ class DoomTask:
     def measures(self):
         """The task's measures at this moment (health, kills, items, medkits picked, where they apply)."""
         measures = {m: self.game.get_game_variable(v) for m, v in self.variables.items()}
-        if self.counts_medkits:
-            measures["medkits"] = self.medkits
+        if self.counted:
+            measures[self.counted] = self.pickups
         return measures
 
     def close(self):
@@ -1334,9 +1340,10 @@ def parse_args(argv):
     parser.error = fail   # one line and exit status 2, for every bad argument
     parser.add_argument("--target", help=f"master task: {', '.join(TASKS)} or a --task (default battle)")
     parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
-    parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE]",
+    parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE][:pickups=REWARD]",
                         help="define a task from a ViZDoom config (its map, buttons, timeout, rewards), its "
-                             "reward times SCALE (default 1); repeatable")
+                             "reward times SCALE (default 1); pickups: items are rises of health or bullets, "
+                             "each paying REWARD; repeatable")
     parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
@@ -1403,17 +1410,28 @@ def parse_tasks(target, subtasks_text, n_threads):
 
 
 def parse_task_options(texts):
-    """The --task NAME=PATH.cfg[:SCALE] options: each defined in TASKS (exit 2 on a bad one) -> definitions."""
+    """The --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] options: each defined in TASKS (exit 2 on a bad one)
+    -> definitions."""
     definitions = {}
     for text in texts:
         name, equals, rest = text.partition("=")
         if not equals or not name or not rest:
-            fail(f"--task {text!r}: expected NAME=PATH.cfg[:SCALE]")
+            fail(f"--task {text!r}: expected NAME=PATH.cfg[:SCALE][:pickups=REWARD]")
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
             fail(f"--task {text!r}: a NAME of letters, digits, '_', '.' and '-' only")
         if name in BUILT_IN or name in definitions:
             fail(f"--task {name!r}: the name of {'a built-in task' if name in BUILT_IN else 'another --task'}; "
                  f"choose another")
+        pickups = None
+        counted = re.fullmatch(r"(.*):pickups=([^:]*)", rest)
+        if counted:
+            rest = counted.group(1)
+            try:
+                pickups = float(counted.group(2))
+            except ValueError:
+                pickups = -1.0
+            if not (math.isfinite(pickups) and pickups >= 0):
+                fail(f"--task {text!r}: pickups=REWARD takes a number >= 0, not {counted.group(2)!r}")
         path, scale = rest, 1.0
         head, colon, tail = rest.rpartition(":")
         if colon and not tail.lower().endswith(".cfg"):
@@ -1424,7 +1442,7 @@ def parse_task_options(texts):
         if not os.path.isfile(path) or not os.access(path, os.R_OK):
             fail(f"--task {name!r}: {path} is not a readable file")
         try:
-            definitions[name] = define_task(name, path, scale)
+            definitions[name] = define_task(name, path, scale, pickups=pickups)
         except ValueError as error:
             fail(f"--task {name!r}: {error}")
     return definitions

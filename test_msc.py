@@ -687,6 +687,8 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
     (lambda d: f"dtc={d / 'defend_the_center.cfg'}:0", "SCALE"),
     (lambda d: f"dtc={d / 'defend_the_center.cfg'}:-1", "SCALE"),
     (lambda d: f"dtc={d / 'defend_the_center.cfg'}:big", "SCALE"),
+    (lambda d: f"dtc={d / 'defend_the_center.cfg'}:pickups=-1", "pickups=REWARD takes a number >= 0"),
+    (lambda d: f"dtc={d / 'defend_the_center.cfg'}:0.1:pickups=many", "pickups=REWARD takes a number >= 0"),
     (lambda d: f"dtc={d / 'garbage.cfg'}", "ViZDoom cannot load"),
     (lambda d: f"dtc={d / 'nomap.cfg'}", "names no map that exists"),
     (lambda d: f"dtc={d / 'nobuttons.cfg'}", "no available_buttons"),
@@ -1041,6 +1043,33 @@ def test_medkit_bonus_pays_each_health_rise_on_top_of_the_maps_reward():
         assert game.measures()["medkits"] == in_episode
         rises += in_episode
     game.close()
+    assert rises >= 2
+
+
+def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bullets():
+    cfg = os.path.join(vizdoom.scenarios_path, "health_gathering.cfg")    # medkits only: health rises
+    definition = msc.parse_task_options([f"hg_pickups={cfg}:0.01:pickups=50"])["hg_pickups"]
+    assert definition["pickups"] == 50.0 and definition["scale"] == 0.01
+    game = msc.DoomTask("hg_pickups", 5)
+    rng = np.random.default_rng(5)
+    rises = steps = 0
+    variables = (vizdoom.GameVariable.HEALTH, vizdoom.GameVariable.AMMO2)
+    while rises < 2 and steps < 3000:                # random play until two medkits are picked
+        game.reset()
+        levels, done, in_episode = [game.game.get_game_variable(v) for v in variables], False, 0
+        while not done:
+            reward, done, _ = game.step(int(rng.integers(3)))
+            steps += 1
+            now = [game.game.get_game_variable(v) for v in variables]
+            rose = int(any(a > b for a, b in zip(now, levels)))
+            in_episode += rose
+            if not done:                             # the map pays +1 a tic alive: 4 a step
+                assert reward == 4 + 50 * rose, (reward, rose)
+            levels = now
+        assert game.measures()["items"] == in_episode    # items are the pickups, not ITEMCOUNT (0 here)
+        rises += in_episode
+    game.close()
+    del msc.TASKS["hg_pickups"]
     assert rises >= 2
 
 
