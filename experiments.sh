@@ -94,12 +94,13 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
   fi
   if [[ " $EVALUATE " == *" $target "* ]] && [ ! -f "$dir/eval.csv" ]; then
     echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
-    rm -f "$dir/eval.csv.tmp"
+    rm -f "$dir/eval.tmp.csv" "$dir/eval.tmp.episodes.csv"
     if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
-        --out "$dir/eval.csv.tmp" > "$dir/eval.txt" 2>&1; then
+        --out "$dir/eval.tmp.csv" > "$dir/eval.txt" 2>&1; then
       echo "   $name: evaluation stopped or failed, see $dir/eval.txt"; return 1
     fi
-    mv "$dir/eval.csv.tmp" "$dir/eval.csv"
+    mv "$dir/eval.tmp.episodes.csv" "$dir/eval.episodes.csv"   # one row per episode
+    mv "$dir/eval.tmp.csv" "$dir/eval.csv"                     # the summary, last: the row's evaluation is done
   fi
 }
 

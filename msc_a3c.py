@@ -76,6 +76,7 @@ SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+EVAL_THREADS = CORES           # --eval: games played at once
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
 RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
@@ -290,8 +291,12 @@ class DoomTask:
                           for m in self.spec["measures"] if m in MEASURE_VARIABLES and m != self.counted}
         self.rising = [getattr(vizdoom.GameVariable, v) for v in self.spec.get("pickup_variables", ())]
 
-    def reset(self):
-        """Start an episode (on a randomly chosen map name, for random starts) and return its first frame."""
+    def reset(self, seed=None):
+        """Start an episode (on a randomly chosen map name, for random starts) and return its first frame.
+        seed: the episode's own seed, which then decides it whatever the game played before (--eval)."""
+        if seed is not None:
+            self.game.set_seed(seed)
+            self.rng = np.random.default_rng(seed)
         maps = self.spec["maps"]
         if len(maps) > 1:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
@@ -1021,42 +1026,82 @@ def train(config, make_env=None, resume_state=None, quiet=False):
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
-def evaluate(state, episodes, seed, make_env=DoomTask, record=None):
-    """Play the checkpoint's target task for `episodes` episodes; return reward, length and measures of each.
+def episode_seed(seed, episode):
+    """The seed of evaluation episode `episode` (0, 1, ...): its game and its action sampling."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
-    record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent saw.
+
+def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
+    """Play the checkpoint's target task for `episodes` episodes on `threads` games at once; return reward,
+    length and measures of each, in episode order. Each episode has its own seed, so any number of threads
+    plays the same episodes.
+
+    record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
+    saw (one thread).
     """
     config = state["config"]
     task = config["target"]
     net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in config["tasks"]})
     for name, flat in parameter_groups(net).items():
         flat.copy_(state["params"][name])
-    env = make_env(task, seed)
-    generator = torch.Generator().manual_seed(seed)
-    frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
-    results = []
+    results, queue, errors = [None] * episodes, collections.deque(range(episodes)), []
+    stop = threading.Event()
+
+    def player():
+        env, generator = None, torch.Generator()
+        frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
+        try:
+            env = make_env(task, seed)
+            with torch.no_grad():
+                while not stop.is_set():
+                    try:
+                        episode = queue.popleft()             # each episode to one thread
+                    except IndexError:
+                        break
+                    frames[0] = env.reset(episode_seed(seed, episode))
+                    generator.manual_seed(episode_seed(seed, episode))
+                    state_hc, total, length, done = zero_state(), 0.0, 0, False
+                    while not done and not stop.is_set():
+                        if record is not None and len(record) < RECORD_MAX_STEPS:
+                            record.append((env.screen, episode + 1, length, total, env.measures()))
+                        action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
+                        reward, done, frame = env.step(action)
+                        total, length = total + reward, length + 1
+                        if not done:
+                            frames[0, :-1] = frames[0, 1:].copy()
+                            frames[0, -1] = frame
+                    results[episode] = {"episode": episode, "reward": total, "length": length, **env.measures()}
+        except Exception as error:                            # noqa: BLE001 - reported by the main thread
+            errors.append(f"{type(error).__name__}: {error}")
+            stop.set()
+        finally:
+            if env is not None:
+                close_quietly(env)
+
+    players = [threading.Thread(target=player, daemon=True, name=f"eval-{i}")
+               for i in range(1 if record is not None else min(threads, episodes))]
     try:
-        with torch.no_grad():
-            for _ in range(episodes):
-                frames[0] = env.reset()
-                state_hc, total, length, done = zero_state(), 0.0, 0, False
-                while not done:
-                    if record is not None and len(record) < RECORD_MAX_STEPS:
-                        record.append((env.screen, len(results) + 1, length, total, env.measures()))
-                    action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
-                    reward, done, frame = env.step(action)
-                    total, length = total + reward, length + 1
-                    if not done:
-                        frames[0, :-1] = frames[0, 1:].copy()
-                        frames[0, -1] = frame
-                results.append({"reward": total, "length": length, **env.measures()})
+        for p in players:
+            p.start()
+        while any(p.is_alive() for p in players):            # the main thread stays free for Ctrl-C
+            time.sleep(0.05)
     finally:
-        close_quietly(env)
+        stop.set()
+        for p in players:
+            p.join()
+    if errors:
+        raise RuntimeError("; ".join(errors))
     return results
 
 
-def evaluation_table(paths, episodes, seed, out, record=None):
-    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items.
+def episodes_path(out):
+    """Where the evaluation's episodes go beside its table `out`: eval.csv -> eval.episodes.csv."""
+    return (out[:-4] if out.endswith(".csv") else out) + ".episodes.csv"
+
+
+def evaluation_table(paths, episodes, seed, out, record=None, threads=1):
+    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items
+    (in `out`), and one row per episode played (in episodes_path(out)).
 
     record: an animated WebP file that receives the episodes played (of its one checkpoint).
     """
@@ -1064,34 +1109,38 @@ def evaluation_table(paths, episodes, seed, out, record=None):
     targets = {s["config"]["target"] for s in states}
     if len(targets) > 1:
         fail(f"--eval checkpoints play different targets ({', '.join(sorted(targets))}); give one target's")
-    if os.path.exists(out):
-        fail(f"{out} exists; choose another --out for the evaluation table")
+    for path in (out, episodes_path(out)):
+        if os.path.exists(path):
+            fail(f"{path} exists; choose another --out for the evaluation table")
     task = targets.pop()
     measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
                                        if m in TASKS[task]["measures"]]
     label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "medkits": "Medkits",
              "health": "Health"}
-    rows, screens = [], None if record is None else []
+    rows, played, screens = [], [], None if record is None else []
     for path, state in zip(paths, states):
-        results = evaluate(state, episodes, seed, record=screens)
+        results = evaluate(state, episodes, seed, record=screens, threads=threads)
         config = state["config"]
         row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
+        played += [{"checkpoint": path, "episode": r["episode"], "seed": episode_seed(seed, r["episode"]),
+                    **{m: r[m] for m in measures}} for r in results]
         for m in measures:
             values = np.array([r[m] for r in results], dtype=float)
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
         rows.append(row)
-    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}")
+    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, {threads} games at once")
     print(f"{'agent, run folder, T':60s} " + " ".join(f"{label[m]:>17s}" for m in measures))
     for row in rows:
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
         name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
         print(f"{name:60s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
-    with open(out, "w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"table: {out}")
+    for path, table in ((episodes_path(out), played), (out, rows)):
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, list(table[0]))
+            writer.writeheader()
+            writer.writerows(table)
+    print(f"table: {out}; episodes: {episodes_path(out)}")
     if record is not None:
         write_recording(screens, record, task)
 
@@ -1344,7 +1393,8 @@ def parse_args(argv):
                         help="define a task from a ViZDoom config (its map, buttons, timeout, rewards), its "
                              "reward times SCALE (default 1); pickups: items are rises of health or bullets, "
                              "each paying REWARD; repeatable")
-    parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS})")
+    parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS}); with --eval, "
+                                                             f"games played at once (default {EVAL_THREADS})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
     parser.add_argument("--seed", type=int, help="seed of the weights, games, action sampling and, with "
@@ -1515,7 +1565,7 @@ def main(argv=None):
             ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
     if args.eval:
         evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
-                         args.out or "evaluation.csv", args.record)
+                         args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
         return 0
     if args.plot:
         if not args.out:

@@ -47,7 +47,9 @@ class CueEnv:
         frame[:, self.cue * width:(self.cue + 1) * width] = 255
         return frame
 
-    def reset(self):
+    def reset(self, seed=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
         self.t, self.hits = 0, 0
         return self._frame()
 
@@ -567,7 +569,7 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     config = tiny_config(tmp_path, "--steps", "300")
     msc.train(config, make_env=CueEnv, quiet=True)
     monkeypatch.setattr(msc, "DoomTask", CueEnv)
-    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv, None))
+    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv, None, 1))
     ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
     out = tmp_path / "table.csv"
     assert msc.main(["--eval", ckpt, ckpt, "--episodes", "4", "--out", str(out)]) == 0
@@ -578,7 +580,15 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     # each CueEnv episode pays 100 per right choice over 8 steps: a mean in [0, 800]
     assert 0 <= float(rows[0]["reward_mean"]) <= 800 and float(rows[0]["reward_mean"]) % 25 == 0
     assert float(rows[0]["health_mean"]) * 100 == pytest.approx(float(rows[0]["reward_mean"]))
+    episodes = list(csv.DictReader(open(tmp_path / "table.episodes.csv")))    # one row per episode played
+    assert [int(e["episode"]) for e in episodes] == [0, 1, 2, 3] * 2
+    for row in rows:
+        rewards = [float(e["reward"]) for e in episodes if e["checkpoint"] == row["checkpoint"]][:4]
+        assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
     with pytest.raises(SystemExit):                                # never overwrites a table
+        msc.main(["--eval", ckpt, "--out", str(out)])
+    os.remove(out)                                                 # nor the episodes beside it
+    with pytest.raises(SystemExit):
         msc.main(["--eval", ckpt, "--out", str(out)])
     png = tmp_path / "curves.png"
     assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
@@ -712,6 +722,18 @@ def test_two_tasks_of_one_name_and_task_with_eval_are_refused(tmp_path):
     assert result.returncode == 2 and "another --task" in result.stderr
     result = cli("--task", f"d={cfg}", "--eval", "x.pt", cwd=tmp_path)
     assert result.returncode == 2 and "runs' own definitions" in result.stderr
+
+
+def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
+    torch.manual_seed(2)
+    net = msc.MasterSlaveNet({"s": 6})
+    state = {"config": {"target": "s", "tasks": ["s"]},
+             "params": {k: v.clone() for k, v in msc.parameter_groups(net).items()}}
+    one = msc.evaluate(state, 5, seed=3, threads=1)
+    three = msc.evaluate(state, 5, seed=3, threads=3)
+    assert one == three and [r["episode"] for r in one] == [0, 1, 2, 3, 4]
+    assert len({(r["reward"], r["length"]) for r in one}) > 1        # the episodes differ from each other
+    assert msc.evaluate(state, 2, seed=4, threads=2) != one[:2]
 
 
 def test_eval_records_the_episode_it_plays(tmp_path):
@@ -893,7 +915,7 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
     args = {"train": ["--target", "s", "--subtasks", "none", "--threads", "2", "--steps", "100000000",
                       "--run-dir", str(tmp_path / "run")],
             "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
-                     "--episodes", "1000", "--out", str(tmp_path / "table.csv")],
+                     "--episodes", "1000", "--threads", "2", "--out", str(tmp_path / "table.csv")],
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
     if death == "os._exit":                   # a crash of the trainer's own making, 8 s after its start
         argv = [sys.executable, "-c", "import os, sys, threading; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
@@ -904,7 +926,7 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
     bystanders = engine_pids(os.getpid())
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     try:
-        wanted, deadline = 1 if command == "eval" else 2, time.time() + 60
+        wanted, deadline = 2, time.time() + 60
         while time.time() < deadline:                 # its engines up, with their files
             engines = engine_pids(proc.pid)
             files = shared_memory_of(engines)
