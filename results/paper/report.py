@@ -1,11 +1,20 @@
-"""The paper's tables and figures from the runs of experiments.sh: Table 1 with the ratio joint / alone,
-each task's measures by fifth of its steps (Figures 4-6, at equal T_i), and the figures (needs matplotlib).
+"""The paper's tables and figures from the runs of experiments.sh: Table 1 with the ratio joint / alone
+and its 95% interval over seeds, each task's measures by fifth of its steps (Figures 4-6, at equal T_i,
+with intervals of the differences), and the figures (needs matplotlib).
 
     python results/paper/report.py results/paper/runs > results/paper/report.txt
+    python results/paper/report.py OUT [--target NAME] [--control DIR]   # another grid, its 8-thread control
+
+Seeds are the unit: each agent's evaluation mean (or a run's mean over a fifth of its episodes) is one
+value, and two kinds are compared by their seeds' values. The interval of a ratio is Welch's on the log
+of the seed means, exp(mean log a - mean log b +- t se), with the bootstrap over seeds beside it; the
+p-value is Welch's two-sided test of the same difference. Numpy only: the t distribution is integrated
+here.
 """
 import csv
 import glob
 import json
+import math
 import os
 import re
 import sys
@@ -52,6 +61,69 @@ def episodes(path, task):
     return np.array([int(r["T_i"]) for r in rows]), rows
 
 
+def t_cdf(t, df):
+    """Student's t distribution function, by integrating its density (numpy only, accurate to about 1e-6)."""
+    x = np.linspace(0.0, abs(t), 20001)
+    pdf = (1 + x ** 2 / df) ** (-(df + 1) / 2)
+    norm = np.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
+    half = norm * np.sum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))
+    return 0.5 + math.copysign(half, t)
+
+
+def t_quantile(p, df):
+    """The t value with t_cdf(t, df) = p, by bisection."""
+    low, high = -1e3, 1e3
+    for _ in range(100):
+        mid = (low + high) / 2
+        low, high = (mid, high) if t_cdf(mid, df) < p else (low, mid)
+    return (low + high) / 2
+
+
+def welch(a, b):
+    """Welch's test of mean(a) - mean(b): (difference, its 95% interval, two-sided p), or None below 2 seeds."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return None
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    diff, se = a.mean() - b.mean(), math.sqrt(va + vb)
+    if se == 0:
+        return diff, (diff, diff), 0.0 if diff else 1.0
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = t_quantile(0.975, df) * se
+    return diff, (diff - half, diff + half), 2 * (1 - t_cdf(abs(diff) / se, df))
+
+
+def ratio_interval(a, b):
+    """The ratio mean(a) / mean(b) of two kinds' seed values, Welch's 95% interval on the logs, its p, and the
+    bootstrap's 95% percentile interval over seeds (10,000 resamples, seed 0); intervals None below 2 seeds."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ratio = a.mean() / b.mean()
+    if len(a) < 2 or len(b) < 2 or (a <= 0).any() or (b <= 0).any():
+        return ratio, None, None, None
+    _, (low, high), p = welch(np.log(a), np.log(b))
+    rng = np.random.default_rng(0)
+    boot = (rng.choice(a, (10000, len(a))).mean(1) / rng.choice(b, (10000, len(b))).mean(1))
+    return ratio, (math.exp(low), math.exp(high)), p, tuple(np.percentile(boot, [2.5, 97.5]))
+
+
+def verdict(interval, paper):
+    """The words an interval allows, against 1 (no effect) and the paper's ratio."""
+    if interval is None:
+        return "one seed: no interval, no verdict"
+    low, high = interval
+    if low > 1:
+        words = "reproduced in direction (interval above 1)"
+    elif high < 1:
+        words = "the opposite of the paper's direction (interval below 1)"
+    else:
+        words = "not distinguished from 1"
+    if high < paper:
+        return words + f"; below the paper's size ({paper:.2f})"
+    if low > paper:
+        return words + f"; above the paper's size ({paper:.2f})"
+    return words + f"; the paper's size ({paper:.2f}) inside the interval"
+
+
 def mean_se(values):
     """Mean and standard error over seeds (se 0 for one seed)."""
     values = np.asarray(values, dtype=float)
@@ -67,48 +139,60 @@ def evaluation(path):
     return n, float(r["kills_mean"]), float(r["items_mean"]), " ".join(cells)
 
 
-def table1(kinds):
-    """Table 1: each Battle agent's evaluation, the mean over seeds, and the ratio joint / alone."""
-    print("## Table 1: Battle, Frag and Items per evaluation episode")
+def table1(kinds, target="battle", control=None):
+    """Table 1: each agent's evaluation, the mean over seeds, and the ratios to the target alone (and to the
+    control: the target alone on as many threads as the joint run gives it) with intervals and verdicts."""
+    budgets = sorted({json.load(open(os.path.join(path, "config.json")))["thresholds"][target]
+                      for source in (kinds, control or {}) for name, runs in source.items()
+                      if name.startswith(target + "+") for _, path in runs})
+    print(f"## Table 1: {target}, Frag and Items per evaluation episode; budget: "
+          f"{' and '.join(f'{b:,}' for b in budgets)} master steps")
     print("mean +- standard error over the episodes of each agent; over seeds: mean, sd over seeds (n)\n")
     print(f"{'agent':24s} {'seed':>4s} {'episodes':>8s} {'Frag':>15s} {'Items':>15s} {'wall':>7s} {'frames':>10s}  commit")
     means, commits = {}, {}
-    if os.path.isfile(UNTRAINED):
+    if os.path.isfile(UNTRAINED) and target == "battle":
         n, _, _, cells = evaluation(UNTRAINED)
         print(f"{'untrained policy':24s} {'':>4s} {n:8d} {cells}")
-    for subtasks in PAPER_TABLE1:
-        name = f"battle+{subtasks}"
+    groups = [(subtasks, f"{target}+{subtasks}", kinds) for subtasks in PAPER_TABLE1]
+    if control:
+        groups.append(("control", f"{target}+none", control))
+    for subtasks, name, source in groups:
         per_seed = []
-        for seed, path in kinds.get(name, []):
+        for seed, path in source.get(name, []):
             if not os.path.isfile(os.path.join(path, "eval.csv")):
                 continue
             n, frag, items, cells = evaluation(os.path.join(path, "eval.csv"))
             info = row_info(path)
             wall = f"{int(info['wall_seconds']) / 60:.0f} min" if "wall_seconds" in info else "-"
-            print(f"{name:24s} {seed:4d} {n:8d} {cells} {wall:>7s} {info.get('frames', '-'):>10s}  "
+            label = name + (" (control)" if subtasks == "control" else "")
+            print(f"{label:24s} {seed:4d} {n:8d} {cells} {wall:>7s} {info.get('frames', '-'):>10s}  "
                   f"{info.get('commit', '-').split()[0]}")
             per_seed.append((frag, items))
             commits.setdefault(subtasks, set()).add(info.get("commit", "-").split()[0])
         if per_seed:
             frags, items = np.array(per_seed).T
             sd = lambda v: f"{v.std(ddof=1):.2f}" if len(v) > 1 else "-"   # noqa: E731
-            print(f"{name + ', over seeds':24s} {'':4s} {'':8s} {frags.mean():7.2f} sd {sd(frags):>5s}"
+            label = name + (" (control)" if subtasks == "control" else "")
+            print(f"{label + ', over seeds':24s} {'':4s} {'':8s} {frags.mean():7.2f} sd {sd(frags):>5s}"
                   f" {items.mean():7.2f} sd {sd(items):>5s}   ({len(per_seed)} seeds)")
             means[subtasks] = (frags, items)
     print()
-    if "none" in means and len(means) > 1:
-        print("ratio to Battle alone: means over seeds, +- propagated from the standard errors over seeds")
-        for subtasks, (frags, _) in means.items():
-            if subtasks == "none":
+    for base, title in (("none", f"{target} alone (16 threads)"), ("control", f"the control ({target} alone, 8 threads)")):
+        if base not in means or len(means) < 2:
+            continue
+        print(f"ratio to {title}: mean over seeds / mean over seeds; 95% interval: Welch on the log of the seed "
+              "means [bootstrap over seeds beside it]; p: Welch, two-sided; verdict from the Welch interval")
+        for subtasks in PAPER_TABLE1:
+            if subtasks == "none" or subtasks not in means:
                 continue
-            parts = []
             for k, label in ((0, "Frag"), (1, "Items")):
-                (a, sa), (b, sb) = mean_se(means[subtasks][k]), mean_se(means["none"][k])
-                error = f" +- {a / b * np.hypot(sa / a, sb / b):.2f}" if len(frags) > 1 else " (one seed: no error)"
+                ratio, interval, p, boot = ratio_interval(means[subtasks][k], means[base][k])
                 paper = PAPER_TABLE1[subtasks][k] / PAPER_TABLE1["none"][k]
-                parts.append(f"{label} {a / b:.2f}{error} (paper {paper:.2f})")
-            print(f"  battle+{subtasks}: " + ", ".join(parts) + f"; {len(frags)} seeds against {len(means['none'][0])};"
-                  f" commits {','.join(sorted(commits[subtasks]))} against {','.join(sorted(commits['none']))}")
+                detail = (f"[{interval[0]:.2f}, {interval[1]:.2f}] [bootstrap {boot[0]:.2f}, {boot[1]:.2f}] "
+                          f"p = {p:.2f}" if interval else "")
+                print(f"  {target}+{subtasks} {label:5s} {ratio:.2f} {detail}: {verdict(interval, paper)}; "
+                      f"{len(means[subtasks][k])} seeds against {len(means[base][k])}; commits "
+                      f"{','.join(sorted(commits[subtasks]))} against {','.join(sorted(commits[base]))}")
         print()
 
 
@@ -127,16 +211,17 @@ def by_fifths(title, groups, task, measures):
     print(f"{task}: mean per episode over the episodes that ended in each fifth of T_i in [0, {end}] (equal T_i "
           "for every run); then over seeds (the seeds' range in brackets)\n")
     print(f"{'run':30s} {'seeds':>6s} {'measure':8s} " + " ".join(f"{'fifth ' + str(k + 1):>24s}" for k in range(5)))
+    seed_values = {}                                 # (label, measure) -> each seed's mean in each fifth
     for label, members in runs.items():
         for measure in measures:
-            cells = []
+            cells, table = [], []
+            for _, t_i, rows in members:
+                table.append([np.mean(inside) if inside else np.nan for inside in
+                              ([float(r[measure]) for t, r in zip(t_i, rows) if k * end / 5 < t <= (k + 1) * end / 5]
+                               for k in range(5))])
+            seed_values[label, measure] = np.array(table)
             for k in range(5):
-                low, high = k * end / 5, (k + 1) * end / 5
-                values = []
-                for _, t_i, rows in members:
-                    inside = [float(r[measure]) for t, r in zip(t_i, rows) if low < t <= high]
-                    if inside:
-                        values.append(np.mean(inside))
+                values = [v for v in seed_values[label, measure][:, k] if not np.isnan(v)]
                 if values:
                     span = f" [{min(values):.4g},{max(values):.4g}]" if len(values) > 1 else ""
                     cells.append(f"{np.mean(values):.4g}{span}")
@@ -145,6 +230,24 @@ def by_fifths(title, groups, task, measures):
             print(f"{label:30s} {','.join(str(r[0]) for r in members):>6s} {measure:8s} "
                   + " ".join(f"{c:>24s}" for c in cells))
     print()
+    reference = next(iter(runs))
+    for label in list(runs)[1:]:
+        for measure in measures:
+            a, b = seed_values[label, measure], seed_values[reference, measure]
+            parts = []
+            for what, pick in (("last fifth", lambda v: v[:, 4]), ("mean of the five fifths", lambda v: v.mean(1))):
+                x, y = pick(a), pick(b)
+                x, y = x[~np.isnan(x)], y[~np.isnan(y)]
+                test = welch(x, y)
+                if test is None:
+                    parts.append(f"{what}: one seed, no interval")
+                    continue
+                diff, (low, high), p = test
+                words = "higher" if low > 0 else "lower" if high < 0 else "not distinguished"
+                parts.append(f"{what} {diff:+.4g} [{low:+.4g}, {high:+.4g}] p = {p:.2f}: {words}")
+            print(f"  {label} - {reference}, {measure}: " + "; ".join(parts))
+    if len(runs) > 1:
+        print("  (difference of the seed means; 95% interval and two-sided p by Welch over seeds)\n")
 
 
 def first_last_fifth(kinds, name):
@@ -158,24 +261,26 @@ def first_last_fifth(kinds, name):
             if len(rows) < 5:
                 continue
             fifth = len(rows) // 5
-            cols = [msc.TASKS[task]["curve"]] + [m for m in ("kills", "items", "medkits") if m in msc.TASKS[task]["measures"]]
+            spec = msc.TASKS.get(task, dict(curve="reward", measures=("health", "kills", "items")))   # a --task
+            cols = [spec["curve"]] + [m for m in ("kills", "items", "medkits") if m in spec["measures"]]
             text = ", ".join(f"{m} {np.mean([float(r[m]) for r in rows[:fifth]]):.4g} -> "
                              f"{np.mean([float(r[m]) for r in rows[-fifth:]]):.4g}" for m in cols)
             print(f"  {task:7s} {len(rows):5d} episodes, T_i {t_i[-1]}: {text}")
         print()
 
 
-def figures(kinds, out_dir):
+def figures(kinds, out_dir, target="battle"):
     """Figures 4, 5 and 6 as PNG files in out_dir (this script's own files: each is rewritten)."""
     try:
         import matplotlib  # noqa: F401 - optional
     except ImportError:
         print("figures: skipped (matplotlib is not installed)")
         return
-    plans = [("fig4-battle.png", ["battle+none", "battle+c+cn+s"], ["battle"], None),
-             ("fig4-battle-rows.png", ["battle+none", "battle+c", "battle+cn", "battle+s", "battle+c+cn+s"],
-              ["battle"], 1),                       # seed 1 of every kind
-             ("fig5-slaves.png", ["c+none", "cn+none", "s+none", "battle+c+cn+s"], ["c", "cn", "s"], None),
+    t = target
+    plans = [(f"fig4-{t}.png", [f"{t}+none", f"{t}+c+cn+s"], [t], None),
+             (f"fig4-{t}-rows.png", [f"{t}+none", f"{t}+c", f"{t}+cn", f"{t}+s", f"{t}+c+cn+s"],
+              [t], 1),                              # seed 1 of every kind
+             ("fig5-slaves.png", ["c+none", "cn+none", "s+none", f"{t}+c+cn+s"], ["c", "cn", "s"], None),
              ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"], None)]
     for filename, names, tasks, only_seed in plans:
         chosen = [p for n in names for s, p in kinds.get(n, []) if only_seed in (None, s)]
@@ -190,22 +295,32 @@ def figures(kinds, out_dir):
             print(f"{filename}: not drawn")
 
 
-def main(out):
+def main(out, target="battle", control=None):
     kinds = read_runs(out)
     if not kinds:
         sys.exit(f"report.py: no runs in {out}")
-    table1(kinds)
-    first_last_fifth(kinds, "battle+c+cn+s")
+    control_kinds = read_runs(control) if control else None
+    table1(kinds, target, control_kinds)
+    first_last_fifth(kinds, f"{target}+c+cn+s")
     pick = lambda *names: [(n, kinds[n]) for n in names if n in kinds]   # noqa: E731
-    by_fifths("Figure 4: Battle alone and with subtasks, at equal master steps", pick(
-        "battle+none", "battle+c", "battle+cn", "battle+s", "battle+c+cn+s"), "battle", ["reward", "kills", "items"])
+    groups = pick(*(f"{target}+{s}" for s in ("none", "c", "cn", "s", "c+cn+s")))
+    if control_kinds and f"{target}+none" in control_kinds:
+        groups.append((f"{target}+none (control)", control_kinds[f"{target}+none"]))
+    by_fifths(f"Figure 4: {target} alone and with subtasks, at equal master steps", groups, target,
+              ["reward", "kills", "items"])
     for task in ("c", "cn", "s"):
-        by_fifths(f"Figure 5: {task} alone and as a slave of Battle, at equal T_i", pick(f"{task}+none", "battle+c+cn+s"),
-                  task, [msc.TASKS[task]["curve"]])
+        by_fifths(f"Figure 5: {task} alone and as a slave of {target}, at equal T_i",
+                  pick(f"{task}+none", f"{target}+c+cn+s"), task, [msc.TASKS[task]["curve"]])
     by_fifths("Figure 6: cn alone, with c, with s, at equal T_i", pick("cn+none", "cn+c", "cn+s"), "cn", ["length"])
     out = os.path.abspath(out)   # results/paper/runs draws results/paper/fig*.png; another folder, its own
-    figures(kinds, os.path.dirname(out) if os.path.basename(out) == "runs" else out)
+    figures(kinds, os.path.dirname(out) if os.path.basename(out) == "runs" else out, target)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else os.path.join(ROOT, "results", "paper", "runs"))
+    import argparse
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("out", nargs="?", default=os.path.join(ROOT, "results", "paper", "runs"))
+    parser.add_argument("--target", default="battle", help="the grid's target task (default battle)")
+    parser.add_argument("--control", help="the folder of the target's 8-thread control rows")
+    args = parser.parse_args()
+    main(args.out, args.target, args.control)
