@@ -19,6 +19,7 @@ import collections
 import csv
 import ctypes
 import functools
+import gzip
 import glob
 import hashlib
 import json
@@ -1187,6 +1188,18 @@ def plotted(task):
     return TASKS.get(task, dict(title=task, curve="reward"))
 
 
+def episode_rows(run_dir):
+    """A run folder's episodes.csv as rows, or its gzip-compressed form episodes.csv.gz (finished runs kept small)."""
+    path = os.path.join(run_dir, "episodes.csv")
+    if os.path.isfile(path):
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+    if os.path.isfile(path + ".gz"):
+        with gzip.open(path + ".gz", "rt", newline="") as f:
+            return list(csv.DictReader(f))
+    fail(f"{path} not found; --plot takes run folders")
+
+
 def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
     """Each task's curve measure (moving average) against T_i: a panel per task of `tasks` (default all).
 
@@ -1194,13 +1207,9 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     """
     groups = {}
     for run_dir in run_dirs:
-        path = os.path.join(run_dir, "episodes.csv")
-        if not os.path.isfile(path):
-            fail(f"{path} not found; --plot takes run folders")
+        rows = episode_rows(run_dir)
         with open(os.path.join(run_dir, "config.json")) as f:
             config = json.load(f)
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
         name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
         if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
             name += ", map rewards"

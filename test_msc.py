@@ -4,6 +4,7 @@ environment, real ViZDoom runs, and the faults a long run must survive.
     python -m pytest -q test_msc.py
 """
 import csv
+import gzip
 import json
 import math
 import os
@@ -593,6 +594,14 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     png = tmp_path / "curves.png"
     assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    # a finished run kept small: episodes.csv.gz reads as episodes.csv did, and plots
+    plain = os.path.join(config["run_dir"], "episodes.csv")
+    rows = list(csv.DictReader(open(plain)))
+    with open(plain, "rb") as f, gzip.open(plain + ".gz", "wb") as g:
+        g.write(f.read())
+    os.remove(plain)
+    assert msc.episode_rows(config["run_dir"]) == rows and len(rows) > 10
+    assert msc.main(["--plot", config["run_dir"], "--out", str(tmp_path / "again.png")]) == 0
 
 
 def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monkeypatch):

@@ -1,4 +1,4 @@
-"""Summarise training runs from their episodes.csv: per task, the mean over the episodes that ended in
+"""Summarise training runs from their episodes.csv (or episodes.csv.gz): per task, the mean over the episodes that ended in
 each fifth of its steps T_i, and over its last 100 episodes, of reward (raw, as paid), length (agent
 steps) and the task's measures. Then, for each task trained alone, pass or fail against the learning
 issue's targets (Battle: from the run's eval.csv, which experiments.sh writes).
@@ -13,6 +13,8 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
+import msc_a3c as msc  # noqa: E402 - episode_rows reads episodes.csv or episodes.csv.gz
 
 
 def untrained(task):
@@ -49,8 +51,7 @@ def check(run_dir, task, mine):
 
 checks = []
 for run_dir in sys.argv[1:]:
-    with open(os.path.join(run_dir, "episodes.csv"), newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = msc.episode_rows(run_dir)
     config = json.load(open(os.path.join(run_dir, "config.json")))
     for task in config["tasks"]:
         mine = [r for r in rows if r["task"] == task]

@@ -56,8 +56,7 @@ def row_info(path):
 
 def episodes(path, task):
     """(T_i, episode rows) of one task of a run, in the order they ended."""
-    with open(os.path.join(path, "episodes.csv"), newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["task"] == task]
+    rows = [r for r in msc.episode_rows(path) if r["task"] == task]
     return np.array([int(r["T_i"]) for r in rows]), rows
 
 
