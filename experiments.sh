@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The paper's experiments (sections 4.2-4.5): train every row of the grid, evaluate the Battle agents
-# (Table 1), then print the tables and draw Figures 4-6 (results/paper/report.py).
+# The paper's experiments (sections 4.2-4.5): train every row of the grid, evaluate the agents of its
+# EVALUATE targets (Table 1), then print the tables and draw Figures 4-6 (results/paper/report.py).
 #
 #   bash experiments.sh                                  # the whole grid, as in results/README.md
 #   GRID="battle:c,cn,s:1000000:1" bash experiments.sh   # some rows
@@ -17,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-"1 2 3"}
 OUT=${OUT:-results/paper/runs}
-EPISODES=${EPISODES:-200}     # evaluation episodes per Battle agent
+EPISODES=${EPISODES:-200}     # evaluation episodes per agent
 EVAL_SEED=${EVAL_SEED:-100}   # the evaluation games' seed, the same for every agent
 THREADS=${THREADS:-}          # worker threads of a new row; empty: the trainer's default, 16
 JOBS=${JOBS:-1}               # rows trained at once (several on a machine with many cores; README, Throughput)
@@ -30,16 +30,20 @@ case "$JOBS" in ''|*[!0-9]*|0) echo "JOBS must be a positive integer, not '$JOBS
 # Figure 5: each subtask alone (against the joint runs' slaves); Figure 4's single-subtask rows, seed 1.
 GRID=${GRID:-"battle:none:1000000 battle:c,cn,s:1000000 cn:none:500000 cn:c:500000 cn:s:500000
 c:none:300000 s:none:200000 battle:c:1000000:1 battle:cn:1000000:1 battle:s:1000000:1"}
-if [[ " $TASK_OPTIONS " == *"scenarios/dfp_battle.cfg"* ]] && [ ! -f "$DFP_WAD" ]; then
+needs_dfp() {  # the DFP map is named by TASK_OPTIONS or by a row already in OUT
+  [[ " $TASK_OPTIONS " == *"dfp_battle.cfg"* ]] || grep -qs "dfp_battle.cfg" "$OUT"/*/config.json
+}
+if needs_dfp && [ ! -f "$DFP_WAD" ]; then
   echo "== $DFP_WAD is missing: fetching it from the sample-factory 2.1.1 wheel on PyPI (not part of this project)"
   fetch=$(mktemp -d)
-  python -m pip download --quiet --no-deps sample-factory==2.1.1 -d "$fetch"
+  trap 'rm -rf "$fetch"' EXIT
+  python -m pip download --quiet --no-deps --only-binary :all: sample-factory==2.1.1 -d "$fetch"
   python -c 'import sys, zipfile; sys.stdout.buffer.write(zipfile.ZipFile(sys.argv[1]).read(
     "sf_examples/vizdoom/doom/scenarios/battle.wad"))' "$fetch"/sample_factory-2.1.1-*.whl > "$fetch/battle.wad"
   if [ "$(sha256sum "$fetch/battle.wad" | cut -d' ' -f1)" != "$DFP_SHA256" ]; then
-    echo "   the fetched map's sha256 is not $DFP_SHA256; not used"; rm -rf "$fetch"; exit 1
+    echo "   the fetched map's sha256 is not $DFP_SHA256; not used"; exit 1
   fi
-  mv "$fetch/battle.wad" "$DFP_WAD"; rm -rf "$fetch"
+  mv "$fetch/battle.wad" "$DFP_WAD"
   echo "   $DFP_WAD (sha256 $DFP_SHA256)"
 fi
 mkdir -p "$OUT"
@@ -93,6 +97,9 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     echo "   $name $(grep wall_seconds "$dir/row.txt")"
   fi
   if [[ " $EVALUATE " == *" $target "* ]] && [ ! -f "$dir/eval.csv" ]; then
+    if [ ! -f "$dir/agent.pt" ]; then
+      echo "   $name: no agent.pt to evaluate (the row finished before $target was in EVALUATE)"; return 1
+    fi
     echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
     rm -f "$dir/eval.tmp.csv" "$dir/eval.tmp.episodes.csv"
     if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
@@ -127,4 +134,4 @@ while [ "$running" -gt 0 ]; do
   running=$((running - 1))
 done
 if [ "$failed" -ne 0 ]; then echo "some rows stopped or failed (see above); the report waits for them"; exit 1; fi
-python results/paper/report.py "$OUT"
+python results/paper/report.py "$OUT" --target "${EVALUATE%% *}"

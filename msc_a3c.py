@@ -1027,6 +1027,11 @@ def train(config, make_env=None, resume_state=None, quiet=False):
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
+def eval_games(episodes, threads, record):
+    """Games played at once: `threads`, fewer for fewer episodes, one for --record (its episodes in order)."""
+    return 1 if record is not None else max(1, min(threads, episodes))
+
+
 def episode_seed(seed, episode):
     """The seed of evaluation episode `episode` (0, 1, ...): its game and its action sampling."""
     return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
@@ -1048,11 +1053,17 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
     results, queue, errors = [None] * episodes, collections.deque(range(episodes)), []
     stop = threading.Event()
 
-    def player():
-        env, generator = None, torch.Generator()
+    def player(thread_id):
+        env, generator, episode = None, torch.Generator(), None
         frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
         try:
-            env = make_env(task, seed)
+            for attempt in range(1, MAX_GAME_STARTS + 1):     # an engine that fails to start gets a few tries
+                try:
+                    env = make_env(task, seed)
+                    break
+                except ENGINE_ERRORS:
+                    if attempt == MAX_GAME_STARTS:
+                        raise
             with torch.no_grad():
                 while not stop.is_set():
                     try:
@@ -1071,16 +1082,17 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
                         if not done:
                             frames[0, :-1] = frames[0, 1:].copy()
                             frames[0, -1] = frame
-                    results[episode] = {"episode": episode, "reward": total, "length": length, **env.measures()}
+                    results[episode] = {"episode": episode + 1, "reward": total, "length": length, **env.measures()}
         except Exception as error:                            # noqa: BLE001 - reported by the main thread
-            errors.append(f"{type(error).__name__}: {error}")
+            where = f"game {thread_id}" + ("" if episode is None else f", episode {episode + 1}")
+            errors.append(f"{where}: {type(error).__name__}: {error}")
             stop.set()
         finally:
             if env is not None:
                 close_quietly(env)
 
-    players = [threading.Thread(target=player, daemon=True, name=f"eval-{i}")
-               for i in range(1 if record is not None else min(threads, episodes))]
+    players = [threading.Thread(target=player, args=(i,), daemon=True, name=f"eval-{i}")
+               for i in range(eval_games(episodes, threads, record))]
     try:
         for p in players:
             p.start()
@@ -1089,7 +1101,8 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
     finally:
         stop.set()
         for p in players:
-            p.join()
+            if p.ident is not None:                           # started (a signal may come between starts)
+                p.join()
     if errors:
         raise RuntimeError("; ".join(errors))
     return results
@@ -1124,13 +1137,14 @@ def evaluation_table(paths, episodes, seed, out, record=None, threads=1):
         config = state["config"]
         row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
-        played += [{"checkpoint": path, "episode": r["episode"], "seed": episode_seed(seed, r["episode"]),
+        played += [{"checkpoint": path, "episode": r["episode"], "seed": episode_seed(seed, r["episode"] - 1),
                     **{m: r[m] for m in measures}} for r in results]
         for m in measures:
             values = np.array([r[m] for r in results], dtype=float)
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
         rows.append(row)
-    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, {threads} games at once")
+    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, "
+          f"{eval_games(episodes, threads, record)} games at once")
     print(f"{'agent, run folder, T':60s} " + " ".join(f"{label[m]:>17s}" for m in measures))
     for row in rows:
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
@@ -1189,15 +1203,18 @@ def plotted(task):
 
 
 def episode_rows(run_dir):
-    """A run folder's episodes.csv as rows, or its gzip-compressed form episodes.csv.gz (finished runs kept small)."""
-    path = os.path.join(run_dir, "episodes.csv")
-    if os.path.isfile(path):
-        with open(path, newline="") as f:
-            return list(csv.DictReader(f))
+    """A run folder's episodes as rows: its episodes.csv.gz (a finished run kept small), then its episodes.csv
+    (what a run resumed after compression went on to write)."""
+    path, rows = os.path.join(run_dir, "episodes.csv"), []
+    if not os.path.isfile(path) and not os.path.isfile(path + ".gz"):
+        fail(f"{path} not found (nor {path}.gz); give run folders")
     if os.path.isfile(path + ".gz"):
         with gzip.open(path + ".gz", "rt", newline="") as f:
-            return list(csv.DictReader(f))
-    fail(f"{path} not found; --plot takes run folders")
+            rows += list(csv.DictReader(f))
+    if os.path.isfile(path):
+        with open(path, newline="") as f:
+            rows += list(csv.DictReader(f))
+    return rows
 
 
 def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
@@ -1383,6 +1400,16 @@ def positive_int(text):
     return value
 
 
+def non_negative_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def positive_float(text):
     try:
         value = float(text)
@@ -1406,7 +1433,7 @@ def parse_args(argv):
                                                              f"games played at once (default {EVAL_THREADS})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=int, help="seed of the weights, games, action sampling and, with "
+    parser.add_argument("--seed", type=non_negative_int, help="seed of the weights, games, action sampling and, with "
                                                   "--lr-sample, the rates (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
@@ -1573,8 +1600,12 @@ def main(argv=None):
         if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
             ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
     if args.eval:
-        evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
-                         args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
+        try:
+            evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
+                             args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
+        except RuntimeError as error:
+            print(f"msc_a3c.py: evaluation stopped: {error}", file=sys.stderr, flush=True)
+            return 1
         return 0
     if args.plot:
         if not args.out:

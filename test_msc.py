@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -433,6 +434,7 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     (["--steps", "0"], "positive integer"),
     (["--steps", "ten"], "positive integer"),
     (["--lr-heads", "-1"], "positive number"),
+    (["--seed", "-1"], "integer >= 0"),
     (["--eval", "no/such/checkpoint.pt"], "checkpoint not found"),
     (["--resume", "no/such/run"], "checkpoint not found"),
     (["--plot", "no/such/run", "--out", "x.png"], "not found"),
@@ -582,7 +584,7 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     assert 0 <= float(rows[0]["reward_mean"]) <= 800 and float(rows[0]["reward_mean"]) % 25 == 0
     assert float(rows[0]["health_mean"]) * 100 == pytest.approx(float(rows[0]["reward_mean"]))
     episodes = list(csv.DictReader(open(tmp_path / "table.episodes.csv")))    # one row per episode played
-    assert [int(e["episode"]) for e in episodes] == [0, 1, 2, 3] * 2
+    assert [int(e["episode"]) for e in episodes] == [1, 2, 3, 4] * 2
     for row in rows:
         rewards = [float(e["reward"]) for e in episodes if e["checkpoint"] == row["checkpoint"]][:4]
         assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
@@ -740,7 +742,7 @@ def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
              "params": {k: v.clone() for k, v in msc.parameter_groups(net).items()}}
     one = msc.evaluate(state, 5, seed=3, threads=1)
     three = msc.evaluate(state, 5, seed=3, threads=3)
-    assert one == three and [r["episode"] for r in one] == [0, 1, 2, 3, 4]
+    assert one == three and [r["episode"] for r in one] == [1, 2, 3, 4, 5]
     assert len({(r["reward"], r["length"]) for r in one}) > 1        # the episodes differ from each other
     assert msc.evaluate(state, 2, seed=4, threads=2) != one[:2]
 
@@ -1081,7 +1083,14 @@ def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bull
     cfg = os.path.join(vizdoom.scenarios_path, "health_gathering.cfg")    # medkits only: health rises
     definition = msc.parse_task_options([f"hg_pickups={cfg}:0.01:pickups=50"])["hg_pickups"]
     assert definition["pickups"] == 50.0 and definition["scale"] == 0.01
-    game = msc.DoomTask("hg_pickups", 5)
+    try:
+        picked_by_random_play("hg_pickups")
+    finally:
+        del msc.TASKS["hg_pickups"]
+
+
+def picked_by_random_play(task):
+    game = msc.DoomTask(task, 5)
     rng = np.random.default_rng(5)
     rises = steps = 0
     variables = (vizdoom.GameVariable.HEALTH, vizdoom.GameVariable.AMMO2)
@@ -1100,8 +1109,37 @@ def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bull
         assert game.measures()["items"] == in_episode    # items are the pickups, not ITEMCOUNT (0 here)
         rises += in_episode
     game.close()
-    del msc.TASKS["hg_pickups"]
     assert rises >= 2
+
+
+class ScriptedGame:
+    """A stand-in for DoomGame that plays back health and bullets, to test counting on a rise of either."""
+    def __init__(self, levels):
+        self.levels, self.t = levels, 0
+
+    def make_action(self, buttons, tics):
+        self.t += 1
+        return 0.0
+
+    def get_game_variable(self, variable):
+        return self.levels[self.t][0 if variable == vizdoom.GameVariable.HEALTH else 1]
+
+    def is_episode_finished(self):
+        return self.t == len(self.levels) - 1
+
+    def get_state(self):
+        return types.SimpleNamespace(screen_buffer=np.zeros((120, 160), np.uint8))
+
+
+def test_pickups_count_one_a_step_when_health_or_bullets_rise():
+    game = msc.DoomTask.__new__(msc.DoomTask)
+    game.rising = [vizdoom.GameVariable.HEALTH, vizdoom.GameVariable.AMMO2]
+    game.pickup_reward, game.pickups, game.buttons = 0.5, 0, [[1]]
+    #              start     hurt      clip      medkit    both      shot      none
+    levels = [(100, 40), (80, 40), (80, 50), (95, 50), (100, 60), (100, 59), (100, 59)]
+    game.game, game.levels = ScriptedGame(levels), list(levels[0])
+    paid = [game.step(0)[0] for _ in range(len(levels) - 1)]
+    assert paid == [0.0, 0.5, 0.5, 0.5, 0.0, 0.0] and game.pickups == 3
 
 
 def test_task_cfgs_match_the_task_table():

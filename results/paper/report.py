@@ -61,12 +61,13 @@ def episodes(path, task):
 
 
 def t_cdf(t, df):
-    """Student's t distribution function, by integrating its density (numpy only, accurate to about 1e-6)."""
-    x = np.linspace(0.0, abs(t), 20001)
-    pdf = (1 + x ** 2 / df) ** (-(df + 1) / 2)
-    norm = np.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
-    half = norm * np.sum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))
-    return 0.5 + math.copysign(half, t)
+    """Student's t distribution function, numpy only: its density integrated in theta = atan(x / sqrt(df)),
+    where it is cos(theta)^(df - 1), bounded on [0, pi/2) for df >= 1 (accurate to about 1e-7)."""
+    theta = np.linspace(0.0, math.atan(abs(t) / math.sqrt(df)), 20001)
+    f = np.cos(theta) ** (df - 1)
+    norm = math.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(math.pi)
+    half = norm * float(np.sum((f[1:] + f[:-1]) / 2 * np.diff(theta)))
+    return min(max(0.5 + math.copysign(half, t), 0.0), 1.0)
 
 
 def t_quantile(p, df):
@@ -93,22 +94,23 @@ def welch(a, b):
 
 
 def ratio_interval(a, b):
-    """The ratio mean(a) / mean(b) of two kinds' seed values, Welch's 95% interval on the logs, its p, and the
-    bootstrap's 95% percentile interval over seeds (10,000 resamples, seed 0); intervals None below 2 seeds."""
+    """Two kinds' seed values: the ratio of their means, the ratio of their geometric means with Welch's 95%
+    interval on the logs and its p, and the bootstrap's 95% percentile interval of the ratio of means over
+    seeds (10,000 resamples, seed 0); the last three None below 2 seeds a kind or with a value <= 0."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     ratio = a.mean() / b.mean()
     if len(a) < 2 or len(b) < 2 or (a <= 0).any() or (b <= 0).any():
-        return ratio, None, None, None
-    _, (low, high), p = welch(np.log(a), np.log(b))
+        return ratio, None, None, None, None
+    diff, (low, high), p = welch(np.log(a), np.log(b))
     rng = np.random.default_rng(0)
     boot = (rng.choice(a, (10000, len(a))).mean(1) / rng.choice(b, (10000, len(b))).mean(1))
-    return ratio, (math.exp(low), math.exp(high)), p, tuple(np.percentile(boot, [2.5, 97.5]))
+    return ratio, math.exp(diff), (math.exp(low), math.exp(high)), p, tuple(np.percentile(boot, [2.5, 97.5]))
 
 
-def verdict(interval, paper):
+def verdict(interval, paper, why="one seed"):
     """The words an interval allows, against 1 (no effect) and the paper's ratio."""
     if interval is None:
-        return "one seed: no interval, no verdict"
+        return f"{why}: no interval, no verdict"
     low, high = interval
     if low > 1:
         words = "reproduced in direction (interval above 1)"
@@ -179,17 +181,20 @@ def table1(kinds, target="battle", control=None):
     for base, title in (("none", f"{target} alone (16 threads)"), ("control", f"the control ({target} alone, 8 threads)")):
         if base not in means or len(means) < 2:
             continue
-        print(f"ratio to {title}: mean over seeds / mean over seeds; 95% interval: Welch on the log of the seed "
-              "means [bootstrap over seeds beside it]; p: Welch, two-sided; verdict from the Welch interval")
+        print(f"ratio to {title}: mean over seeds / mean over seeds; then the ratio of geometric means with its "
+              "95% interval (Welch on the log of the seed means) and p (Welch, two-sided), and the bootstrap over "
+              "seeds' 95% interval of the ratio of means; the verdict follows the Welch interval")
         for subtasks in PAPER_TABLE1:
             if subtasks == "none" or subtasks not in means:
                 continue
             for k, label in ((0, "Frag"), (1, "Items")):
-                ratio, interval, p, boot = ratio_interval(means[subtasks][k], means[base][k])
+                a, b = means[subtasks][k], means[base][k]
+                ratio, geometric, interval, p, boot = ratio_interval(a, b)
                 paper = PAPER_TABLE1[subtasks][k] / PAPER_TABLE1["none"][k]
-                detail = (f"[{interval[0]:.2f}, {interval[1]:.2f}] [bootstrap {boot[0]:.2f}, {boot[1]:.2f}] "
-                          f"p = {p:.2f}" if interval else "")
-                print(f"  {target}+{subtasks} {label:5s} {ratio:.2f} {detail}: {verdict(interval, paper)}; "
+                detail = (f"(geometric {geometric:.2f} [{interval[0]:.2f}, {interval[1]:.2f}] p = {p:.2f}; "
+                          f"bootstrap [{boot[0]:.2f}, {boot[1]:.2f}])" if interval else "")
+                why = "one seed" if min(len(a), len(b)) < 2 else "a seed value <= 0"
+                print(f"  {target}+{subtasks} {label:5s} {ratio:.2f} {detail}: {verdict(interval, paper, why)}; "
                       f"{len(means[subtasks][k])} seeds against {len(means[base][k])}; commits "
                       f"{','.join(sorted(commits[subtasks]))} against {','.join(sorted(commits[base]))}")
         print()
