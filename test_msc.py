@@ -1151,3 +1151,26 @@ def test_task_cfgs_match_the_task_table():
         timeout = int(text.split("episode_timeout =")[1].split()[0])
         assert timeout == (2100 if task == "s" else 10500)
     assert msc.TASKS["s"]["n_actions"] == 6 and msc.TASKS["c"]["n_actions"] == 3
+
+
+# ---------------------------------------------------------------------------
+# results/paper/report.py: the statistics behind Table 1's verdicts
+# ---------------------------------------------------------------------------
+def test_report_statistics_match_tables_and_a_hand_computation():
+    sys.path.insert(0, os.path.join(HERE, "results", "paper"))
+    import report
+    # Student's t quantiles from printed tables: df 1, 4, 30
+    assert report.t_quantile(0.975, 1) == pytest.approx(12.706, abs=1e-3)
+    assert report.t_quantile(0.975, 4) == pytest.approx(2.776, abs=1e-3)
+    assert report.t_quantile(0.975, 30) == pytest.approx(2.042, abs=1e-3)
+    assert report.t_cdf(1e6, 3) == pytest.approx(1.0, abs=1e-9) and report.t_cdf(-2.0, 5) == pytest.approx(1 - 0.94903, abs=1e-5)
+    # Welch by hand: a = (1, 2, 3), b = (2, 3, 4, 5): se^2 = 1/3 + 5/12 = 0.75, df = 0.5625 / 0.113426 = 4.959
+    diff, (low, high), p = report.welch([1, 2, 3], [2, 3, 4, 5])
+    half = report.t_quantile(0.975, 0.5625 / ((1 / 3) ** 2 / 2 + (5 / 12) ** 2 / 3)) * math.sqrt(0.75)
+    assert diff == -1.5 and (low, high) == pytest.approx((-1.5 - half, -1.5 + half))
+    assert half == pytest.approx(2.2317, abs=2e-3) and p == pytest.approx(0.144, abs=2e-3)
+    ratio, geometric, interval, p, boot = report.ratio_interval([2, 4, 8], [1, 2, 4])
+    assert ratio == 2 and geometric == pytest.approx(2) and interval[0] < 2 < interval[1]
+    assert report.verdict((1.2, 3.0), 1.59).startswith("reproduced in direction")
+    assert report.verdict((0.3, 1.4), 1.59) == "not distinguished from 1; below the paper's size (1.59)"
+    assert report.ratio_interval([1, 2], [0, 3])[2] is None       # a seed value <= 0: no log interval
