@@ -232,14 +232,20 @@ def define_task(name, cfg, scale=1.0, digests=None, pickups=None):
 
 
 def restore_tasks(config):
-    """Define again the tasks a run defined (its config's task_defs), checking their files; exit 2 if not."""
+    """Define again the tasks a run defined (its config's task_defs), checking their files; exit 2 if not. A cfg
+    no longer where the run found it is looked for in scenarios/ (a run made in another clone of this project)."""
+    def same(a, b):
+        return {k: v for k, v in a.items() if k != "cfg"} == {k: v for k, v in b.items() if k != "cfg"}
     for name, definition in config.get("task_defs", {}).items():
-        if TASKS.get(name, {}).get("definition") == definition:
+        if same(TASKS.get(name, {}).get("definition", {}), definition):
             continue                                   # an earlier checkpoint of the same --eval defined it
         if name in TASKS:
             fail(f"task {name!r} is defined twice, differently, by the checkpoints given")
+        cfg, shipped = definition["cfg"], os.path.join(SCENARIOS, os.path.basename(definition["cfg"]))
+        if not os.path.isfile(cfg) and os.path.isfile(shipped):
+            cfg = shipped                              # its digest still has to match (define_task)
         try:
-            define_task(name, definition["cfg"], definition["scale"], definition, definition.get("pickups"))
+            define_task(name, cfg, definition["scale"], definition, definition.get("pickups"))
         except ValueError as error:
             fail(f"the run's task {name!r} cannot be played again: {error}")
 

@@ -1079,6 +1079,22 @@ def test_medkit_bonus_pays_each_health_rise_on_top_of_the_maps_reward():
     assert rises >= 2
 
 
+def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest():
+    shipped = os.path.join(HERE, "scenarios", "s.cfg")
+    definition = msc.define_task("my_shoot", shipped, 0.01)
+    del msc.TASKS["my_shoot"]
+    elsewhere = dict(definition, cfg="/another/clone/scenarios/s.cfg")    # no such file here
+    try:
+        msc.restore_tasks({"task_defs": {"my_shoot": elsewhere}})
+        assert msc.TASKS["my_shoot"]["cfg"] == os.path.abspath(shipped)
+        msc.restore_tasks({"task_defs": {"my_shoot": elsewhere}})          # a second checkpoint of that run
+    finally:
+        msc.TASKS.pop("my_shoot", None)
+    with pytest.raises(SystemExit):                                      # other bytes: refused
+        msc.restore_tasks({"task_defs": {"my_shoot": dict(elsewhere, cfg_sha256="0" * 64)}})
+    msc.TASKS.pop("my_shoot", None)
+
+
 def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bullets():
     cfg = os.path.join(vizdoom.scenarios_path, "health_gathering.cfg")    # medkits only: health rises
     definition = msc.parse_task_options([f"hg_pickups={cfg}:0.01:pickups=50"])["hg_pickups"]
