@@ -630,13 +630,13 @@ def limit_malloc_arenas(n=MALLOC_ARENAS):
         pass
 
 
-def start_game(run, task, seed):
+def start_game(make_env, task, seed, stop):
     """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
     for attempt in range(1, MAX_GAME_STARTS + 1):
         try:
-            return run.make_env(task, seed + attempt - 1)
+            return make_env(task, seed + attempt - 1)
         except ENGINE_ERRORS as error:
-            if attempt == MAX_GAME_STARTS or run.stop.is_set():
+            if attempt == MAX_GAME_STARTS or stop.is_set():
                 raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
             time.sleep(0.5)
 
@@ -664,7 +664,7 @@ def worker(run, thread_id, task, loop=None):
     run.generators[thread_id] = generator
     game = None
     try:
-        game = start_game(run, task, seed)
+        game = start_game(run.make_env, task, seed, run.stop)
         with run.lock:
             run.ready += 1
         while True:
@@ -678,7 +678,7 @@ def worker(run, thread_id, task, loop=None):
                     run.restarts[task] += 1
                 print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
                       file=sys.stderr, flush=True)
-                game = start_game(run, task, seed + 7919 * run.restarts[task])
+                game = start_game(run.make_env, task, seed + 7919 * run.restarts[task], run.stop)
     except BaseException as error:                                    # noqa: BLE001 - reported by main
         run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
         run.stop.set()
@@ -1044,8 +1044,8 @@ def episode_seed(seed, episode):
 
 
 def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
-    """Play the checkpoint's target task for `episodes` episodes on `threads` games at once; return reward,
-    length and measures of each, in episode order. Each episode has its own seed, so any number of threads
+    """Play the checkpoint's target task for `episodes` episodes on `threads` games at once; return number, seed,
+    reward, length and measures of each, in episode order. Each episode has its own seed, so any number of threads
     plays the same episodes.
 
     record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
@@ -1063,21 +1063,16 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
         env, generator, episode = None, torch.Generator(), None
         frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
         try:
-            for attempt in range(1, MAX_GAME_STARTS + 1):     # an engine that fails to start gets a few tries
-                try:
-                    env = make_env(task, seed)
-                    break
-                except ENGINE_ERRORS:
-                    if attempt == MAX_GAME_STARTS:
-                        raise
+            env = start_game(make_env, task, seed, stop)      # each episode reseeds it (reset)
             with torch.no_grad():
                 while not stop.is_set():
                     try:
                         episode = queue.popleft()             # each episode to one thread
                     except IndexError:
                         break
-                    frames[0] = env.reset(episode_seed(seed, episode))
-                    generator.manual_seed(episode_seed(seed, episode))
+                    own_seed = episode_seed(seed, episode)
+                    frames[0] = env.reset(own_seed)
+                    generator.manual_seed(own_seed)
                     state_hc, total, length, done = zero_state(), 0.0, 0, False
                     while not done and not stop.is_set():
                         if record is not None and len(record) < RECORD_MAX_STEPS:
@@ -1088,7 +1083,8 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
                         if not done:
                             frames[0, :-1] = frames[0, 1:].copy()
                             frames[0, -1] = frame
-                    results[episode] = {"episode": episode + 1, "reward": total, "length": length, **env.measures()}
+                    results[episode] = {"episode": episode + 1, "seed": own_seed, "reward": total, "length": length,
+                                        **env.measures()}
         except Exception as error:                            # noqa: BLE001 - reported by the main thread
             where = f"game {thread_id}" + ("" if episode is None else f", episode {episode + 1}")
             errors.append(f"{where}: {type(error).__name__}: {error}")
@@ -1143,8 +1139,8 @@ def evaluation_table(paths, episodes, seed, out, record=None, threads=1):
         config = state["config"]
         row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
-        played += [{"checkpoint": path, "episode": r["episode"], "seed": episode_seed(seed, r["episode"] - 1),
-                    **{m: r[m] for m in measures}} for r in results]
+        played += [{"checkpoint": path, "episode": r["episode"], "seed": r["seed"], **{m: r[m] for m in measures}}
+                   for r in results]
         for m in measures:
             values = np.array([r[m] for r in results], dtype=float)
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)

@@ -1056,24 +1056,29 @@ def test_battle_scripted_aim_kills_more_than_the_starting_imps_and_timeout():
 
 
 def test_medkit_bonus_pays_each_health_rise_on_top_of_the_maps_reward():
-    game = msc.DoomTask("c", 5, medkit_bonus=100)
+    picked_by_random_play(msc.DoomTask("c", 5, medkit_bonus=100), 100, "medkits", (vizdoom.GameVariable.HEALTH,))
+
+
+def picked_by_random_play(game, bonus, measure, variables):
+    """Random play on health_gathering's map until two pickups: each step where one of `variables` rose pays
+    `bonus` on top of the map's reward, and `measure` counts those steps."""
     rng = np.random.default_rng(5)
     rises = steps = 0
     while rises < 2 and steps < 3000:                # random play until two medkits are picked
         game.reset()
-        health, done, in_episode = game.game.get_game_variable(vizdoom.GameVariable.HEALTH), False, 0
+        levels, done, in_episode = [game.game.get_game_variable(v) for v in variables], False, 0
         while not done:
             reward, done, _ = game.step(int(rng.integers(3)))
             steps += 1
-            now = game.game.get_game_variable(vizdoom.GameVariable.HEALTH)
-            rose = int(now > health)
+            now = [game.game.get_game_variable(v) for v in variables]
+            rose = int(any(a > b for a, b in zip(now, levels)))
             in_episode += rose
             if not done:                             # the map pays +1 a tic alive: 4 a step
-                assert reward == 4 + 100 * rose, (reward, rose)
+                assert reward == 4 + bonus * rose, (reward, rose)
             else:                                    # up to 4 tics alive, then -100 for dying
-                assert -100 <= reward - 100 * rose <= 4, (reward, rose)
-            health = now
-        assert game.measures()["medkits"] == in_episode
+                assert -100 <= reward - bonus * rose <= 4, (reward, rose)
+            levels = now
+        assert game.measures()[measure] == in_episode
         rises += in_episode
     game.close()
     assert rises >= 2
@@ -1099,33 +1104,11 @@ def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bull
     cfg = os.path.join(vizdoom.scenarios_path, "health_gathering.cfg")    # medkits only: health rises
     definition = msc.parse_task_options([f"hg_pickups={cfg}:0.01:pickups=50"])["hg_pickups"]
     assert definition["pickups"] == 50.0 and definition["scale"] == 0.01
-    try:
-        picked_by_random_play("hg_pickups")
+    try:                                         # items are the pickups, not ITEMCOUNT (0 here)
+        picked_by_random_play(msc.DoomTask("hg_pickups", 5), 50, "items",
+                              (vizdoom.GameVariable.HEALTH, vizdoom.GameVariable.AMMO2))
     finally:
         del msc.TASKS["hg_pickups"]
-
-
-def picked_by_random_play(task):
-    game = msc.DoomTask(task, 5)
-    rng = np.random.default_rng(5)
-    rises = steps = 0
-    variables = (vizdoom.GameVariable.HEALTH, vizdoom.GameVariable.AMMO2)
-    while rises < 2 and steps < 3000:                # random play until two medkits are picked
-        game.reset()
-        levels, done, in_episode = [game.game.get_game_variable(v) for v in variables], False, 0
-        while not done:
-            reward, done, _ = game.step(int(rng.integers(3)))
-            steps += 1
-            now = [game.game.get_game_variable(v) for v in variables]
-            rose = int(any(a > b for a, b in zip(now, levels)))
-            in_episode += rose
-            if not done:                             # the map pays +1 a tic alive: 4 a step
-                assert reward == 4 + 50 * rose, (reward, rose)
-            levels = now
-        assert game.measures()["items"] == in_episode    # items are the pickups, not ITEMCOUNT (0 here)
-        rises += in_episode
-    game.close()
-    assert rises >= 2
 
 
 class ScriptedGame:

@@ -125,12 +125,6 @@ def verdict(interval, paper, why="one seed"):
     return words + f"; the paper's size ({paper:.2f}) inside the interval"
 
 
-def mean_se(values):
-    """Mean and standard error over seeds (se 0 for one seed)."""
-    values = np.asarray(values, dtype=float)
-    return values.mean(), (values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0)
-
-
 def evaluation(path):
     """An eval.csv's Frag and Items means, and the text 'mean +- standard error' of each over its episodes."""
     with open(path, newline="") as f:
