@@ -1173,3 +1173,7 @@ def test_report_statistics_match_tables_and_a_hand_computation():
     assert report.verdict((1.2, 3.0), 1.59).startswith("reproduced in direction")
     assert report.verdict((0.3, 1.4), 1.59) == "not distinguished from 1; below the paper's size (1.59)"
     assert report.ratio_interval([1, 2], [0, 3])[2] is None       # a seed value <= 0: no log interval
+    # the budget rule: fourth fifths 10 and 8 (mean 9), last 10.5 and 9 (mean 9.75): 9.75 / 9 = 1.0833, flat
+    ratio, flat = report.stopped_improving([[1, 2, 3, 10, 10.5], [1, 2, 3, 8, 9]])
+    assert ratio == pytest.approx(1.08333, abs=1e-5) and flat
+    assert report.stopped_improving([[1, 2, 3, 4, 5]]) == (pytest.approx(1.25), False)

@@ -203,7 +203,7 @@ def by_fifths(title, groups, task, measures):
         if any(len(t_i) for _, t_i, _ in with_episodes):
             runs[label] = [run for run in with_episodes if len(run[1])]
     if not runs:
-        return
+        return {}
     end = min(int(t_i[-1]) for members in runs.values() for _, t_i, _ in members)
     print(f"## {title}")
     print(f"{task}: mean per episode over the episodes that ended in each fifth of T_i in [0, {end}] (equal T_i "
@@ -246,6 +246,14 @@ def by_fifths(title, groups, task, measures):
             print(f"  {label} - {reference}, {measure}: " + "; ".join(parts))
     if len(runs) > 1:
         print("  (difference of the seed means; 95% interval and two-sided p by Welch over seeds)\n")
+    return seed_values
+
+
+def stopped_improving(by_fifth):
+    """The budget rule of results/table1: the seeds' mean of the last fifth over that of the fourth, and
+    whether it lies within 10% of 1 (by_fifth: one row per seed, five fifths)."""
+    fourth, last = np.nanmean(np.asarray(by_fifth, float)[:, 3:5], axis=0)
+    return last / fourth, abs(last / fourth - 1) <= 0.1
 
 
 def first_last_fifth(kinds, name):
@@ -304,8 +312,13 @@ def main(out, target="battle", control=None):
     groups = pick(*(f"{target}+{s}" for s in ("none", "c", "cn", "s", "c+cn+s")))
     if control_kinds and f"{target}+none" in control_kinds:
         groups.append((f"{target}+none (control)", control_kinds[f"{target}+none"]))
-    by_fifths(f"Figure 4: {target} alone and with subtasks, at equal master steps", groups, target,
-              ["reward", "kills", "items"])
+    fig4 = by_fifths(f"Figure 4: {target} alone and with subtasks, at equal master steps", groups, target,
+                     ["reward", "kills", "items"])
+    if fig4 and (f"{target}+none", "kills") in fig4:
+        ratio, flat = stopped_improving(fig4[f"{target}+none", "kills"])
+        print(f"Budget rule: {target} alone's Frag (kills), mean of its seeds, last fifth / fourth fifth = "
+              f"{ratio:.3f}: {'within' if flat else 'not within'} 10%, so {target} alone has "
+              f"{'stopped' if flat else 'not stopped'} improving by the rule\n")
     for task in ("c", "cn", "s"):
         by_fifths(f"Figure 5: {task} alone and as a slave of {target}, at equal T_i",
                   pick(f"{task}+none", f"{target}+c+cn+s"), task, [msc.TASKS[task]["curve"]])
