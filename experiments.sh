@@ -12,7 +12,8 @@
 #
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once.
-# A finished row drops its checkpoint; a row of an EVALUATE target keeps agent.pt (the weights, for --eval).
+# A finished row drops its checkpoint and compresses its episodes.csv; a row of an EVALUATE target keeps
+# agent.pt (the weights, for --eval).
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-"1 2 3"}
@@ -94,6 +95,8 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
       echo "   $name stopped or failed, see $OUT/$name.log"; return 1
     fi
     finish "$dir" "$target" "$commit"
+    # a finished row's episodes, kept small (--plot, report.py and summarise.py read episodes.csv.gz)
+    if [ ! -e "$dir/episodes.csv.gz" ]; then gzip -9 -n "$dir/episodes.csv"; fi
     echo "   $name $(grep wall_seconds "$dir/row.txt")"
   fi
   if [[ " $EVALUATE " == *" $target "* ]] && [ ! -f "$dir/eval.csv" ]; then
