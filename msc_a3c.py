@@ -68,7 +68,7 @@ LSTM_SIZE = 256
 GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice; see README)
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
-STEPS_PER_CORE = 570           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
+STEPS_PER_CORE = 600           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
@@ -426,15 +426,6 @@ class MasterSlaveNet(nn.Module):
 
     def perception(self):
         return list(self.convs.parameters()) + list(self.lstm.parameters())
-
-    def cnn(self, frames):
-        """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F)."""
-        return cnn_features(frames, self.conv_params)
-
-    def perceive(self, frames, state):
-        """One step of the perception network: frames (1, 4, H, W) and LSTM state (h, c) -> new (h, c)."""
-        return torch.lstm_cell(self.cnn(frames), state, *self.lstm_params)
-
 
 
 def zero_state():
@@ -1115,12 +1106,8 @@ def episodes_path(out):
     return (out[:-4] if out.endswith(".csv") else out) + ".episodes.csv"
 
 
-def evaluation_table(paths, episodes, seed, out, record=None, threads=1):
-    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items
-    (in `out`), and one row per episode played (in episodes_path(out)).
-
-    record: an animated WebP file that receives the episodes played (of its one checkpoint).
-    """
+def evaluation_checkpoints(paths, out):
+    """--eval's checkpoints, loaded and checked before any game starts: one target, and `out` not yet made."""
     states = [load_checkpoint(p) for p in paths]
     targets = {s["config"]["target"] for s in states}
     if len(targets) > 1:
@@ -1128,7 +1115,16 @@ def evaluation_table(paths, episodes, seed, out, record=None, threads=1):
     for path in (out, episodes_path(out)):
         if os.path.exists(path):
             fail(f"{path} exists; choose another --out for the evaluation table")
-    task = targets.pop()
+    return states
+
+
+def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1):
+    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items
+    (in `out`), and one row per episode played (in episodes_path(out)).
+
+    record: an animated WebP file that receives the episodes played (of its one checkpoint).
+    """
+    task = states[0]["config"]["target"]
     measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
                                        if m in TASKS[task]["measures"]]
     label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "medkits": "Medkits",
@@ -1537,7 +1533,7 @@ def parse_task_options(texts):
 
 
 def make_config(args):
-    """Every setting of a run, with the initial learning rates drawn from the run's seed (3.4)."""
+    """Every setting of a run: the initial learning rates fixed, or with --lr-sample drawn from the seed (3.4)."""
     target = args.target or "battle"
     n_threads = args.threads or N_THREADS
     definitions = parse_task_options(args.task)
@@ -1592,38 +1588,39 @@ def main(argv=None):
     if argv is None:                          # the command line; a caller's own handlers are left alone
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, leave_cleanly)
-    if not args.plot:                         # every other mode starts engines
-        try:
-            make_engine_folder()
-        except OSError as error:
-            fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
-                 f"there ({error.strerror}); run from a writable folder")
-        global ENGINE_CLEANER
-        if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
-            ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
-    if args.eval:
-        try:
-            evaluation_table(args.eval, args.episodes, 1 if args.seed is None else args.seed,
-                             args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
-        except RuntimeError as error:
-            print(f"msc_a3c.py: evaluation stopped: {error}", file=sys.stderr, flush=True)
-            return 1
-        return 0
     if args.plot:
         if not args.out:
             fail("--plot needs --out FILE.png")
         plot_runs(args.plot, args.out)
         return 0
-    if args.resume:
+    if args.eval:                             # every input checked before the engines' folder is made
+        states = evaluation_checkpoints(args.eval, args.out or "evaluation.csv")
+    elif args.resume:
         config, state = resume_config(args)
     else:
         config, state = make_config(args), None
+        if not args.benchmark and os.path.exists(config["run_dir"]):
+            fail(f"run folder {config['run_dir']} exists; choose another --run-dir, or --resume it")
+    try:
+        make_engine_folder()
+    except OSError as error:
+        fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
+             f"there ({error.strerror}); run from a writable folder")
+    global ENGINE_CLEANER
+    if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
+        ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
+    if args.eval:
+        try:
+            evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
+                             args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
+        except RuntimeError as error:
+            print(f"msc_a3c.py: evaluation stopped: {error}", file=sys.stderr, flush=True)
+            return 1
+        return 0
     if args.benchmark:
         benchmark(config, args.benchmark)
         return 0
     if state is None:
-        if os.path.exists(config["run_dir"]):
-            fail(f"run folder {config['run_dir']} exists; choose another --run-dir, or --resume it")
         os.makedirs(config["run_dir"])
     with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
         json.dump(config, f, indent=2)

@@ -203,11 +203,12 @@ def test_cnn_sees_each_frame_after_its_brightness_and_contrast_are_removed():
     frames = torch.randint(0, 100, (2, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH))
     brighter = frames * 2 + 40                       # each frame x -> 2x + 40, still within 0..255
     with torch.no_grad():
-        a, b = net.cnn(frames.to(torch.uint8)), net.cnn(brighter.to(torch.uint8))
+        a, b = (msc.cnn_features(x.to(torch.uint8), net.conv_params) for x in (frames, brighter))
     assert torch.allclose(a, b, atol=1e-5) and a.std() > 0.05
     flat = torch.full((1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), 77, dtype=torch.uint8)
     with torch.no_grad():                            # a flat frame becomes all zeros: the network's biases only
-        assert torch.allclose(net.cnn(flat), net.cnn(torch.zeros_like(flat)))
+        assert torch.allclose(msc.cnn_features(flat, net.conv_params),
+                              msc.cnn_features(torch.zeros_like(flat), net.conv_params))
 
 
 def test_assign_threads_and_thresholds():
@@ -277,8 +278,8 @@ def test_rollout_recompute_equals_acting_steps(outputs):
     state = (torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE))
     steps, hc = [], state
     with torch.no_grad():
-        for t in range(7):                           # one step at a time, as acting does
-            hc = net.perceive(frames[t:t + 1], hc)
+        for t in range(7):                           # one step at a time, through the nn.LSTM module
+            hc = net.lstm(msc.cnn_features(frames[t:t + 1], net.conv_params), hc)[1]
             steps.append(F.linear(hc[0], net.heads["s"].weight, net.heads["s"].bias))
         logits, values = getattr(msc, outputs)(frames, *state, net.conv_params, net.lstm_params,
                                                net.head_params["s"])
@@ -304,8 +305,8 @@ def test_compiled_steps_are_torchscript_here_and_equal_their_eager_twins():
             a1, h1, c1 = msc.POLICY_STEP(*inputs, torch.Generator().manual_seed(trial))
             a2, h2, c2 = msc.policy_step(*inputs, torch.Generator().manual_seed(trial))
             assert a1 == a2 and torch.allclose(h1, h2, atol=1e-6) and torch.allclose(c1, c2, atol=1e-6)
-            # and the same state as the update's path (module calls)
-            h3, c3 = net.perceive(inputs[0], (inputs[1], inputs[2]))
+            # and the same state as the nn.LSTM module gives
+            h3, c3 = net.lstm(msc.cnn_features(inputs[0], net.conv_params), (inputs[1], inputs[2]))[1]
             assert torch.allclose(h1, h3, atol=1e-5) and torch.allclose(c1, c3, atol=1e-5)
     screen = torch.randint(0, 256, (msc.SCREEN_H, msc.SCREEN_W), dtype=torch.uint8)
     assert torch.equal(msc.POOL_SCREEN(screen), msc.pool_screen(screen))
@@ -461,6 +462,11 @@ def test_bad_input_real_process_and_existing_run_dir_untouched(tmp_path):
     assert os.listdir(run_dir) == ["notes.txt"] and (run_dir / "notes.txt").read_text() == "keep me"
     result = cli("--target", "cn", "--subtasks", "battle,s", "--threads", "2")
     assert result.returncode == 2 and "fewer than the 3 tasks" in result.stderr
+    # bad input leaves no file behind, not even the engines' folder of the working folder
+    for argv in (["--target", "nope"], ["--eval", str(tmp_path / "missing.pt")], ["--resume", str(tmp_path / "gone")]):
+        result = cli(*argv, cwd=tmp_path)
+        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+        assert sorted(os.listdir(tmp_path)) == ["mine"], argv
 
 
 def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_path):
@@ -1168,8 +1174,10 @@ def test_report_statistics_match_tables_and_a_hand_computation():
     half = report.t_quantile(0.975, 0.5625 / ((1 / 3) ** 2 / 2 + (5 / 12) ** 2 / 3)) * math.sqrt(0.75)
     assert diff == -1.5 and (low, high) == pytest.approx((-1.5 - half, -1.5 + half))
     assert half == pytest.approx(2.2317, abs=2e-3) and p == pytest.approx(0.144, abs=2e-3)
-    ratio, geometric, interval, p, boot = report.ratio_interval([2, 4, 8], [1, 2, 4])
-    assert ratio == 2 and geometric == pytest.approx(2) and interval[0] < 2 < interval[1]
+    # logs ln2 x (1, 2, 3) against ln2 x (0, 1, 2): difference ln2, se ln2 sqrt(2/3), df 4, t 2.7764
+    ratio, geometric, interval, p = report.ratio_interval([2, 4, 8], [1, 2, 4])
+    half = 2.7764 * math.sqrt(2 / 3)
+    assert ratio == 2 and geometric == pytest.approx(2) and interval == pytest.approx((2 ** (1 - half), 2 ** (1 + half)), rel=1e-3)
     assert report.verdict((1.2, 3.0), 1.59).startswith("reproduced in direction")
     assert report.verdict((0.3, 1.4), 1.59) == "not distinguished from 1; below the paper's size (1.59)"
     assert report.ratio_interval([1, 2], [0, 3])[2] is None       # a seed value <= 0: no log interval

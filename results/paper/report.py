@@ -7,8 +7,9 @@ with intervals of the differences), and the figures (needs matplotlib).
 
 Seeds are the unit: each agent's evaluation mean (or a run's mean over a fifth of its episodes) is one
 value, and two kinds are compared by their seeds' values. The interval of a ratio is Welch's on the log
-of the seed means, exp(mean log a - mean log b +- t se), with the bootstrap over seeds beside it; the
-p-value is Welch's two-sided test of the same difference. Numpy only: the t distribution is integrated
+of the seed means, exp(mean log a - mean log b +- t se); the p-value is Welch's two-sided test of the same
+difference. (No bootstrap: with three seeds a kind it has 10 distinct resamples and its intervals fall far
+short of 95%.) Numpy only: the t distribution is integrated
 here.
 """
 import csv
@@ -95,16 +96,13 @@ def welch(a, b):
 
 def ratio_interval(a, b):
     """Two kinds' seed values: the ratio of their means, the ratio of their geometric means with Welch's 95%
-    interval on the logs and its p, and the bootstrap's 95% percentile interval of the ratio of means over
-    seeds (10,000 resamples, seed 0); the last three None below 2 seeds a kind or with a value <= 0."""
+    interval on the logs and its p; the last three None below 2 seeds a kind or with a value <= 0."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     ratio = a.mean() / b.mean()
     if len(a) < 2 or len(b) < 2 or (a <= 0).any() or (b <= 0).any():
-        return ratio, None, None, None, None
+        return ratio, None, None, None
     diff, (low, high), p = welch(np.log(a), np.log(b))
-    rng = np.random.default_rng(0)
-    boot = (rng.choice(a, (10000, len(a))).mean(1) / rng.choice(b, (10000, len(b))).mean(1))
-    return ratio, math.exp(diff), (math.exp(low), math.exp(high)), p, tuple(np.percentile(boot, [2.5, 97.5]))
+    return ratio, math.exp(diff), (math.exp(low), math.exp(high)), p
 
 
 def verdict(interval, paper, why="one seed"):
@@ -176,17 +174,17 @@ def table1(kinds, target="battle", control=None):
         if base not in means or len(means) < 2:
             continue
         print(f"ratio to {title}: mean over seeds / mean over seeds; then the ratio of geometric means with its "
-              "95% interval (Welch on the log of the seed means) and p (Welch, two-sided), and the bootstrap over "
-              "seeds' 95% interval of the ratio of means; the verdict follows the Welch interval")
+              "95% interval (Welch on the log of the seed means) and p (Welch, two-sided); the verdict follows "
+              "that interval")
         for subtasks in PAPER_TABLE1:
             if subtasks == "none" or subtasks not in means:
                 continue
             for k, label in ((0, "Frag"), (1, "Items")):
                 a, b = means[subtasks][k], means[base][k]
-                ratio, geometric, interval, p, boot = ratio_interval(a, b)
+                ratio, geometric, interval, p = ratio_interval(a, b)
                 paper = PAPER_TABLE1[subtasks][k] / PAPER_TABLE1["none"][k]
-                detail = (f"(geometric {geometric:.2f} [{interval[0]:.2f}, {interval[1]:.2f}] p = {p:.2f}; "
-                          f"bootstrap [{boot[0]:.2f}, {boot[1]:.2f}])" if interval else "")
+                detail = (f"(geometric {geometric:.2f} [{interval[0]:.2f}, {interval[1]:.2f}] p = {p:.2f})"
+                          if interval else "")
                 why = "one seed" if min(len(a), len(b)) < 2 else "a seed value <= 0"
                 print(f"  {target}+{subtasks} {label:5s} {ratio:.2f} {detail}: {verdict(interval, paper, why)}; "
                       f"{len(means[subtasks][k])} seeds against {len(means[base][k])}; commits "
@@ -316,9 +314,10 @@ def main(out, target="battle", control=None):
                      ["reward", "kills", "items"])
     if fig4 and (f"{target}+none", "kills") in fig4:
         ratio, flat = stopped_improving(fig4[f"{target}+none", "kills"])
+        words = ("within 10%: stopped improving by the rule" if flat else
+                 "more than 10% above: still improving" if ratio > 1 else "more than 10% below: falling")
         print(f"Budget rule: {target} alone's Frag (kills), mean of its seeds, last fifth / fourth fifth = "
-              f"{ratio:.3f}: {'within' if flat else 'not within'} 10%, so {target} alone has "
-              f"{'stopped' if flat else 'not stopped'} improving by the rule\n")
+              f"{ratio:.3f}, {words}\n")
     for task in ("c", "cn", "s"):
         by_fifths(f"Figure 5: {task} alone and as a slave of {target}, at equal T_i",
                   pick(f"{task}+none", f"{target}+c+cn+s"), task, [msc.TASKS[task]["curve"]])
