@@ -1593,8 +1593,9 @@ def main(argv=None):
             fail("--plot needs --out FILE.png")
         plot_runs(args.plot, args.out)
         return 0
+    eval_out = args.out or "evaluation.csv"
     if args.eval:                             # every input checked before the engines' folder is made
-        states = evaluation_checkpoints(args.eval, args.out or "evaluation.csv")
+        states = evaluation_checkpoints(args.eval, eval_out)
     elif args.resume:
         config, state = resume_config(args)
     else:
@@ -1612,7 +1613,7 @@ def main(argv=None):
     if args.eval:
         try:
             evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
-                             args.out or "evaluation.csv", args.record, args.threads or EVAL_THREADS)
+                             eval_out, args.record, args.threads or EVAL_THREADS)
         except RuntimeError as error:
             print(f"msc_a3c.py: evaluation stopped: {error}", file=sys.stderr, flush=True)
             return 1

@@ -9,8 +9,7 @@ Seeds are the unit: each agent's evaluation mean (or a run's mean over a fifth o
 value, and two kinds are compared by their seeds' values. The interval of a ratio is Welch's on the log
 of the seed means, exp(mean log a - mean log b +- t se); the p-value is Welch's two-sided test of the same
 difference. (No bootstrap: with three seeds a kind it has 10 distinct resamples and its intervals fall far
-short of 95%.) Numpy only: the t distribution is integrated
-here.
+short of 95%.) Numpy only: the t distribution is integrated here.
 """
 import csv
 import glob
@@ -312,7 +311,7 @@ def main(out, target="battle", control=None):
         groups.append((f"{target}+none (control)", control_kinds[f"{target}+none"]))
     fig4 = by_fifths(f"Figure 4: {target} alone and with subtasks, at equal master steps", groups, target,
                      ["reward", "kills", "items"])
-    if fig4 and (f"{target}+none", "kills") in fig4:
+    if (f"{target}+none", "kills") in fig4:
         ratio, flat = stopped_improving(fig4[f"{target}+none", "kills"])
         words = ("within 10%: stopped improving by the rule" if flat else
                  "more than 10% above: still improving" if ratio > 1 else "more than 10% below: falling")
