@@ -72,6 +72,8 @@ STEPS_PER_CORE = 600           # agent steps/s per core of the 2-core benchmark 
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
+STALL_SECONDS = 30             # an engine call unanswered this long: its engine is gone (watch_engines)
+TICK_SECONDS = 0.25            # run_workers' loop: the watchdog, the status line and the checkpoint timer
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
@@ -274,7 +276,9 @@ class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics.
 
     medkit_bonus: raw reward added whenever health rises (a medkit picked); the map's own reward when 0.
+    asked > answered while an engine call is in progress: what watch_engines reads.
     """
+    asked = answered = 0
 
     def __init__(self, task, seed, medkit_bonus=0):
         self.spec = TASKS[task]
@@ -290,7 +294,7 @@ class DoomTask:
         game.set_seed(int(seed) % (2 ** 31))
         make_engine_folder()
         game.init()
-        register_engine(game)
+        self.engine = register_engine(game)                 # its process: pid and start time
         self.game = game
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
         self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
@@ -301,6 +305,7 @@ class DoomTask:
     def reset(self, seed=None):
         """Start an episode (on a randomly chosen map name, for random starts) and return its first frame.
         seed: the episode's own seed, which then decides it whatever the game played before (--eval)."""
+        self.asked += 1
         if seed is not None:
             self.game.set_seed(seed)
             self.rng = np.random.default_rng(seed)
@@ -308,6 +313,7 @@ class DoomTask:
         if len(maps) > 1:
             self.game.set_doom_map(maps[self.rng.integers(len(maps))])
         self.game.new_episode()
+        self.answered = self.asked
         self.screen = self.game.get_state().screen_buffer
         if self.rising:
             self.pickups, self.levels = 0, [self.game.get_game_variable(v) for v in self.rising]
@@ -315,7 +321,9 @@ class DoomTask:
 
     def step(self, action):
         """Play one agent step: (reward, done, next frame or None when done)."""
+        self.asked += 1
         reward = self.game.make_action(self.buttons[action], FRAME_SKIP)
+        self.answered = self.asked
         if self.rising:
             levels = [self.game.get_game_variable(v) for v in self.rising]
             if any(now > before for now, before in zip(levels, self.levels)):   # only a pickup raises them
@@ -336,6 +344,10 @@ class DoomTask:
 
     def close(self):
         self.game.close()
+
+    def kill(self):
+        """SIGKILL the engine, if it still runs: watch_engines' remedy for one that stopped answering."""
+        kill_engine(*self.engine)
 
 
 # ---------------------------------------------------------------------------
@@ -640,42 +652,72 @@ def close_quietly(env):
         pass
 
 
-def worker(run, thread_id, task, loop=None):
+def worker(run, thread_id, task, loop=None, replaced=False):
     """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's).
 
     A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
-    progress is dropped); any other error is recorded and stops the whole run.
+    progress is dropped); any other error is recorded and stops the whole run. replaced: started again by
+    watch_engines, with new seeds.
     """
     torch.set_num_threads(1)
     batch_scheduling()
     seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
+    if replaced:
+        seed += 7919 * run.restarts[task]
     generator = torch.Generator().manual_seed(seed)
-    if thread_id in run.rng_states:                 # --resume: the action sampling goes on where it was
+    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
         generator.set_state(run.rng_states[thread_id])
     run.generators[thread_id] = generator
     game = None
     try:
-        game = start_game(run.make_env, task, seed, run.stop)
+        game = run.games[thread_id] = start_game(run.make_env, task, seed, run.stop)
         with run.lock:
             run.ready += 1
         while True:
             try:
                 return (loop or actor_learner)(run, thread_id, task, game, generator)
             except ENGINE_ERRORS as error:
-                if run.stop.is_set():               # stopping: a terminal's Ctrl-C reaches the engines too
-                    return
+                if run.stop.is_set() or run.games[thread_id] is not game:   # stopping, or replaced
+                    return                  # (a terminal's Ctrl-C reaches the engines too)
+                run.games[thread_id] = None
                 close_quietly(game)
                 with run.lock:
                     run.restarts[task] += 1
                 print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
                       file=sys.stderr, flush=True)
-                game = start_game(run.make_env, task, seed + 7919 * run.restarts[task], run.stop)
+                game = run.games[thread_id] = start_game(run.make_env, task, seed + 7919 * run.restarts[task],
+                                                         run.stop)
     except BaseException as error:                                    # noqa: BLE001 - reported by main
         run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
         run.stop.set()
     finally:
         if game is not None:
             close_quietly(game)
+
+
+def watch_engines(run, workers, loop, seen):
+    """Start afresh the worker of any game that has waited STALL_SECONDS for its engine to answer one call.
+
+    An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
+    good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
+    kills the engine (if alive), leaves the thread and its rollout slot behind and starts another in its
+    place. seen: thread -> (game, call, ticks in that call), kept between ticks.
+    """
+    for thread_id, game in list(run.games.items()):
+        call = game.asked if game is not None and game.asked > game.answered else None
+        last_game, last_call, ticks = seen.get(thread_id, (None, None, 0))
+        ticks = ticks + 1 if call is not None and (game, call) == (last_game, last_call) else 0
+        seen[thread_id] = (game, call, ticks)
+        if ticks * TICK_SECONDS < STALL_SECONDS:      # ticks, not the clock: a Ctrl-Z pause is no stall
+            continue
+        task = run.threads[thread_id]
+        with run.lock:
+            run.restarts[task] += 1
+        print(f"thread {thread_id} ({task}): its engine has not answered for {STALL_SECONDS} s; "
+              f"killing it and starting the thread again", file=sys.stderr, flush=True)
+        run.games[thread_id] = None                  # first: the old thread, if it wakes, then leaves
+        game.kill()
+        workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
 
 
 def flat_gradient(grads: List[torch.Tensor]) -> Tuple[torch.Tensor, float]:
@@ -756,6 +798,15 @@ def start_engine_cleaner():
     return write
 
 
+def kill_engine(pid, started):
+    """SIGKILL the engine `pid` if that very process (its start time `started`) still runs."""
+    try:
+        if process_name(pid) == "vizdoom" and start_time(pid) == str(started):
+            os.kill(int(pid), signal.SIGKILL)
+    except OSError:                        # gone already
+        pass
+
+
 def engine_cleaner(pipe):
     """Wait until the pipe from the trainer closes, however it died, then SIGKILL the engines it registered that
     still run (the same pid, start time and name) and remove their shared-memory files.
@@ -771,11 +822,7 @@ def engine_cleaner(pipe):
         data += chunk
     engines = [line.split() for line in data.decode().splitlines()]
     for pid, started, _ in engines:
-        try:
-            if process_name(pid) == "vizdoom" and start_time(pid) == started:
-                os.kill(int(pid), signal.SIGKILL)
-        except OSError:                    # gone already
-            pass
+        kill_engine(pid, started)
     for _, _, instance_id in engines:      # ViZDoom's shared memory and its two message queues
         for kind in ("SM", "MQCtr", "MQDoom"):
             try:
@@ -785,16 +832,17 @@ def engine_cleaner(pipe):
 
 
 def register_engine(game):
-    """Tell the engine cleaner (if main started one) about the engine `game` has just started."""
-    if ENGINE_CLEANER is None:
-        return
+    """The pid and start time of the engine `game` has just started, told to the engine cleaner if main
+    started one."""
     instance_id = game.get_instance_id()
     pid = engine_pid(instance_id)
     try:
-        line = f"{pid} {start_time(pid) if pid else 0} {instance_id}\n"
+        started = start_time(pid) if pid else 0
     except OSError:                        # the engine died at once: nothing to clean but its files
-        line = f"{pid} 0 {instance_id}\n"
-    os.write(ENGINE_CLEANER, line.encode())   # one write under PIPE_BUF: atomic among threads
+        started = 0
+    if ENGINE_CLEANER is not None:         # one write under PIPE_BUF: atomic among threads
+        os.write(ENGINE_CLEANER, f"{pid} {started} {instance_id}\n".encode())
+    return pid, started
 
 
 def kill_engines():
@@ -923,23 +971,30 @@ def new_run(config, make_env, resume_state=None, threads=None):
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
         slots=RolloutSlots(n_slots), local=[local_network(tasks) for _ in range(n_slots)],
-        rng_states=rng_states, generators={}, ready=0,
+        rng_states=rng_states, generators={}, games={}, ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
         bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(), restarts=collections.Counter(),
         log_episode=lambda *a: None,
         started=time.time())
 
 
+def start_worker(run, thread_id, task, loop, replaced=False):
+    thread = threading.Thread(target=worker, args=(run, thread_id, task, loop, replaced), daemon=True,
+                              name=f"worker-{thread_id}-{task}")
+    thread.start()
+    return thread
+
+
 def run_workers(run, on_tick=None, loop=None):
-    """Start one worker per thread, call on_tick about every 0.25 s, and return when all have stopped."""
+    """Start one worker per thread, watch their engines and call on_tick every TICK_SECONDS, and return when
+    all have stopped (a thread left behind by watch_engines is not waited for)."""
     limit_malloc_arenas()
-    workers = [threading.Thread(target=worker, args=(run, i, task, loop), daemon=True, name=f"worker-{i}-{task}")
-               for i, task in enumerate(run.threads)]
-    for w in workers:
-        w.start()
+    workers = [start_worker(run, i, task, loop) for i, task in enumerate(run.threads)]
+    seen = {}
     try:
         while any(w.is_alive() for w in workers):
-            time.sleep(0.25)
+            time.sleep(TICK_SECONDS)
+            watch_engines(run, workers, loop, seen)
             if on_tick:
                 on_tick()
     finally:
@@ -1348,7 +1403,7 @@ def benchmark(config, seconds, make_env=None):
 
         def on_tick():
             now = time.time()
-            if "start" not in window and run.ready == len(threads):
+            if "start" not in window and run.ready >= len(threads):
                 time.sleep(1.0)                          # let every game settle before measuring
                 window.update(start=time.time(), T=run.counters["T"],
                               timers={k: dict(t) for k, t in list(timers.items())})
