@@ -276,7 +276,8 @@ class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics.
 
     medkit_bonus: raw reward added whenever health rises (a medkit picked); the map's own reward when 0.
-    asked > answered while an engine call is in progress: what watch_engines reads.
+    asked > answered from the start of a step or reset until it returns (for good if it raised): what
+    watch_engines reads.
     """
     asked = answered = 0
 
@@ -608,13 +609,21 @@ class RolloutSlots:
 
     def __exit__(self, *exc):
         with self.mutex:
-            slot = self.held.pop(threading.get_ident())
-            if self.waiting:
-                turn = self.waiting.popleft()
-                turn[1] = slot
-                turn[0].release()
-            else:
-                self.free.append(slot)
+            self.hand_over(self.held.pop(threading.get_ident()))
+
+    def hand_over(self, slot):
+        """Give `slot` to the first thread waiting, or free it (with the mutex held)."""
+        if self.waiting:
+            turn = self.waiting.popleft()
+            turn[1] = slot
+            turn[0].release()
+        else:
+            self.free.append(slot)
+
+    def add(self, slot):
+        """One more slot, numbered `slot`: in place of one that a thread left behind by watch_engines holds."""
+        with self.mutex:
+            self.hand_over(slot)
 
 
 def batch_scheduling():
@@ -677,12 +686,14 @@ def worker(run, thread_id, task, loop=None, replaced=False):
             try:
                 return (loop or actor_learner)(run, thread_id, task, game, generator)
             except ENGINE_ERRORS as error:
-                if run.stop.is_set() or run.games[thread_id] is not game:   # stopping, or replaced
-                    return                  # (a terminal's Ctrl-C reaches the engines too)
-                run.games[thread_id] = None
+                with run.lock:                      # claim the restart, or see watch_engines' claim
+                    mine = run.games[thread_id] is game and not run.stop.is_set()
+                    if mine:
+                        run.games[thread_id] = None
+                        run.restarts[task] += 1
+                if not mine:                        # stopping (Ctrl-C reaches the engines too), or replaced
+                    return
                 close_quietly(game)
-                with run.lock:
-                    run.restarts[task] += 1
                 print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
                       file=sys.stderr, flush=True)
                 game = run.games[thread_id] = start_game(run.make_env, task, seed + 7919 * run.restarts[task],
@@ -696,28 +707,38 @@ def worker(run, thread_id, task, loop=None, replaced=False):
 
 
 def watch_engines(run, workers, loop, seen):
-    """Start afresh the worker of any game that has waited STALL_SECONDS for its engine to answer one call.
+    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine.
 
     An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
     good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
-    kills the engine (if alive), leaves the thread and its rollout slot behind and starts another in its
-    place. seen: thread -> (game, call, ticks in that call), kept between ticks.
+    kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
+    holds, and another thread in its place unless the run is stopping. seen: thread -> (call, ticks in it).
     """
     for thread_id, game in list(run.games.items()):
-        call = game.asked if game is not None and game.asked > game.answered else None
-        last_game, last_call, ticks = seen.get(thread_id, (None, None, 0))
-        ticks = ticks + 1 if call is not None and (game, call) == (last_game, last_call) else 0
-        seen[thread_id] = (game, call, ticks)
+        waiting = game is not None and game.asked > game.answered and workers[thread_id].is_alive()
+        call = (game, game.asked) if waiting else None
+        last, ticks = seen.get(thread_id, (None, 0))
+        ticks = ticks + 1 if call is not None and call == last else 0
+        seen[thread_id] = (call, ticks)
         if ticks * TICK_SECONDS < STALL_SECONDS:      # ticks, not the clock: a Ctrl-Z pause is no stall
             continue
-        task = run.threads[thread_id]
+        task, stopping = run.threads[thread_id], run.stop.is_set()
         with run.lock:
-            run.restarts[task] += 1
-        print(f"thread {thread_id} ({task}): its engine has not answered for {STALL_SECONDS} s; "
-              f"killing it and starting the thread again", file=sys.stderr, flush=True)
-        run.games[thread_id] = None                  # first: the old thread, if it wakes, then leaves
+            if run.games[thread_id] is not game:      # its worker claimed it first, after an engine error
+                continue
+            run.games[thread_id] = None               # so the old thread leaves if it ever wakes
+            if not stopping:
+                run.restarts[task] += 1
+        print(f"thread {thread_id} ({task}): its engine has not answered for {STALL_SECONDS} s; killing it"
+              + ("" if stopping else " and starting the thread again"), file=sys.stderr, flush=True)
+        if workers[thread_id].ident in run.slots.held:
+            run.local.append(local_network(run.config["tasks"]))
+            run.slots.add(len(run.local) - 1)
         game.kill()
-        workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
+        if stopping:
+            del workers[thread_id]                    # nothing to wait for
+        else:
+            workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
 
 
 def flat_gradient(grads: List[torch.Tensor]) -> Tuple[torch.Tensor, float]:
@@ -979,6 +1000,7 @@ def new_run(config, make_env, resume_state=None, threads=None):
 
 
 def start_worker(run, thread_id, task, loop, replaced=False):
+    """A worker thread, started."""
     thread = threading.Thread(target=worker, args=(run, thread_id, task, loop, replaced), daemon=True,
                               name=f"worker-{thread_id}-{task}")
     thread.start()
@@ -989,18 +1011,19 @@ def run_workers(run, on_tick=None, loop=None):
     """Start one worker per thread, watch their engines and call on_tick every TICK_SECONDS, and return when
     all have stopped (a thread left behind by watch_engines is not waited for)."""
     limit_malloc_arenas()
-    workers = [start_worker(run, i, task, loop) for i, task in enumerate(run.threads)]
+    workers = {i: start_worker(run, i, task, loop) for i, task in enumerate(run.threads)}
     seen = {}
     try:
-        while any(w.is_alive() for w in workers):
+        while any(w.is_alive() for w in workers.values()):
             time.sleep(TICK_SECONDS)
             watch_engines(run, workers, loop, seen)
             if on_tick:
                 on_tick()
     finally:
         run.stop.set()
-        for w in workers:
-            w.join()
+        while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
+            time.sleep(TICK_SECONDS)
+            watch_engines(run, workers, loop, seen)
 
 
 def training_games(config):

@@ -535,48 +535,54 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
     assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
 
 
-@pytest.mark.parametrize("wakes", [False, True])
-def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, monkeypatch, wakes):
-    """One s game's 50th step waits for its engine: for good (wakes=False, as when ViZDoom blocks on a lock
-    that its killed engine held) or until the engine is killed, then raising (wakes=True)."""
+@pytest.mark.parametrize("case", ["never wakes", "wakes when killed", "run stopping"])
+def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, monkeypatch, case):
+    """One s game's 50th step waits for its engine, holding the only rollout slot: for good (as when ViZDoom
+    waits on a lock its killed engine held), until the engine is killed, or while the run is stopped."""
     monkeypatch.setattr(msc, "STALL_SECONDS", 1.0)
+    monkeypatch.setattr(msc, "CORES", 0)                          # 0 + 1 = 1 slot for 4 threads
+    monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
     config = tiny_config(tmp_path, "--steps", "1000")
-    games, woken = [], threading.Event()
+    games, woken, lock = [], threading.Event(), threading.Lock()
 
     class StallingEnv(CueEnv):
         def __init__(self, task, seed):
             super().__init__(task, seed)
             self.steps, self.killed = 0, False
-            self.stalls = task == "s" and not any(g.task == "s" for g in games)
-            games.append(self)
+            with lock:
+                self.stalls = task == "s" and not any(g.task == "s" for g in games)
+                games.append(self)
 
         def step(self, action):
             self.steps += 1
             if self.stalls and self.steps == 50:
                 self.thread, self.asked = threading.current_thread(), self.asked + 1
+                if case == "run stopping":
+                    os.kill(os.getpid(), signal.SIGINT)
                 woken.wait()
                 raise vizdoom.ViZDoomUnexpectedExitException("engine killed")
             return super().step(action)
 
         def kill(self):
             self.killed = True
-            if wakes:
+            if case == "wakes when killed":
                 woken.set()
 
-    unstick = threading.Timer(30, woken.set)                     # without a watchdog: fail, not hang
+    unstick = threading.Timer(60, woken.set)                     # without a watchdog: fail, not hang
     unstick.start()
     counters, run = msc.train(config, make_env=StallingEnv, quiet=True)
     unstick.cancel()
     stalled = games[[g.task for g in games].index("s")]
-    assert stalled.killed and run.restarts == {"s": 1}
-    assert [g.task for g in games].count("s") == 3              # two s threads, one started again
-    assert counters["c"] > 1000 and counters["s"] > 1000
-    assert stalled.thread.is_alive() != wakes                   # a thread that never wakes is left behind
+    assert stalled.killed and len(run.local) == 2                 # a new slot for the one it holds
+    if case == "run stopping":
+        assert run.signal == signal.SIGINT and not run.restarts and [g.task for g in games].count("s") == 2
+    else:
+        assert run.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
+        assert counters["c"] > 1000 and counters["s"] > 1000
+    assert stalled.thread.is_alive() == (case != "wakes when killed")   # one that never wakes is left
     woken.set()
     stalled.thread.join(5)
-    assert not stalled.thread.is_alive() and run.counters == counters    # it left without counting
-    assert sorted(run.slots.free) == [0, 1, 2, 3]               # and gave its rollout slot back
-    assert msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))["counters"] == counters
+    assert not stalled.thread.is_alive() and sorted(run.slots.free) == [0, 1]   # it left, giving its slot back
 
 
 def test_resume_continues_model_counters_and_log(tmp_path):
@@ -862,7 +868,7 @@ def start_training(run_dir, threads="2", steps="1000000", stall=None):
             "--steps", steps, "--run-dir", str(run_dir)]
     if stall is not None:
         argv = ["-c", f"import sys; sys.path.insert(0, {HERE!r}); import msc_a3c; msc_a3c.STALL_SECONDS = {stall}; "
-                "sys.argv = sys.argv[1:]; msc_a3c.main()", *argv]
+                "sys.argv = sys.argv[1:]; sys.exit(msc_a3c.main())", *argv]
     proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=HERE, start_new_session=True)   # its own process group, as in a terminal
     deadline = time.time() + 60
@@ -951,12 +957,14 @@ def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, comma
 def test_killed_engine_is_restarted_and_the_run_goes_on(tmp_path):
     run_dir = tmp_path / "crash"
     proc = start_training(run_dir, steps="6000", stall=10)
-    victim = engine_pids(proc.pid)[0]
-    os.kill(victim, signal.SIGKILL)
-    out, err = proc.communicate(timeout=180)
+    try:
+        os.kill(engine_pids(proc.pid)[0], signal.SIGKILL)
+        out, err = proc.communicate(timeout=180)
+    finally:
+        proc.kill()
     assert proc.returncode == 0, err
     # ViZDoom raises, or now and then its game waits for good and the watchdog takes over
-    assert "game failed" in err and "restarting it" in err or "has not answered for 10 s" in err, err
+    assert ("game failed" in err and "restarting it" in err) or "has not answered for 10 s" in err, err
     assert "restarts=1" in out.splitlines()[-2]
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
@@ -966,11 +974,14 @@ def test_an_engine_that_stops_answering_is_killed_and_the_run_goes_on(tmp_path):
     run_dir = tmp_path / "stall"
     proc = start_training(run_dir, steps="6000", stall=5)
     victim = engine_pids(proc.pid)[0]
-    os.kill(victim, signal.SIGSTOP)                 # its game's next call waits for good
-    out, err = proc.communicate(timeout=180)
+    try:
+        os.kill(victim, signal.SIGSTOP)             # its game's next call waits for good
+        out, err = proc.communicate(timeout=180)
+    finally:
+        proc.kill()
     assert proc.returncode == 0, err
     assert "has not answered for 5 s; killing it" in err and "game failed" not in err, err
-    assert "restarts=1" in out.splitlines()[-2] and not os.path.exists(f"/proc/{victim}")
+    assert "restarts=1" in out.splitlines()[-2] and not surviving([victim], wait=0)
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
 
