@@ -73,6 +73,7 @@ CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
 STALL_SECONDS = 30             # an engine call unanswered this long: its engine is gone (watch_engines)
+STOP_STALL_SECONDS = 5         # the same while the run stops, every other thread leaving at its next step
 TICK_SECONDS = 0.25            # run_workers' loop: the watchdog, the status line and the checkpoint timer
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
@@ -720,16 +721,18 @@ def watch_engines(run, workers, loop, seen):
         last, ticks = seen.get(thread_id, (None, 0))
         ticks = ticks + 1 if call is not None and call == last else 0
         seen[thread_id] = (call, ticks)
-        if ticks * TICK_SECONDS < STALL_SECONDS:      # ticks, not the clock: a Ctrl-Z pause is no stall
+        stopping = run.stop.is_set()
+        limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
+        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
             continue
-        task, stopping = run.threads[thread_id], run.stop.is_set()
+        task = run.threads[thread_id]
         with run.lock:
             if run.games[thread_id] is not game:      # its worker claimed it first, after an engine error
                 continue
             run.games[thread_id] = None               # so the old thread leaves if it ever wakes
             if not stopping:
                 run.restarts[task] += 1
-        print(f"thread {thread_id} ({task}): its engine has not answered for {STALL_SECONDS} s; killing it"
+        print(f"thread {thread_id} ({task}): its engine has not answered for {limit} s; killing it"
               + ("" if stopping else " and starting the thread again"), file=sys.stderr, flush=True)
         if workers[thread_id].ident in run.slots.held:
             run.local.append(local_network(run.config["tasks"]))

@@ -539,7 +539,8 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
 def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, monkeypatch, case):
     """One s game's 50th step waits for its engine, holding the only rollout slot: for good (as when ViZDoom
     waits on a lock its killed engine held), until the engine is killed, or while the run is stopped."""
-    monkeypatch.setattr(msc, "STALL_SECONDS", 1.0)
+    monkeypatch.setattr(msc, "STALL_SECONDS", 60.0 if case == "run stopping" else 1.0)
+    monkeypatch.setattr(msc, "STOP_STALL_SECONDS", 1.0)
     monkeypatch.setattr(msc, "CORES", 0)                          # 0 + 1 = 1 slot for 4 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
     config = tiny_config(tmp_path, "--steps", "1000")
@@ -568,14 +569,16 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
             if case == "wakes when killed":
                 woken.set()
 
-    unstick = threading.Timer(60, woken.set)                     # without a watchdog: fail, not hang
+    unstick = threading.Timer(120, woken.set)                    # without a watchdog: fail, not hang
     unstick.start()
+    started = time.time()
     counters, run = msc.train(config, make_env=StallingEnv, quiet=True)
     unstick.cancel()
     stalled = games[[g.task for g in games].index("s")]
     assert stalled.killed and len(run.local) == 2                 # a new slot for the one it holds
     if case == "run stopping":
-        assert run.signal == signal.SIGINT and not run.restarts and [g.task for g in games].count("s") == 2
+        assert run.signal == signal.SIGINT and time.time() - started < 30            # not STALL_SECONDS
+        assert not run.restarts and [g.task for g in games].count("s") == 2
     else:
         assert run.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
         assert counters["c"] > 1000 and counters["s"] > 1000
