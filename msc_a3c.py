@@ -715,14 +715,14 @@ def watch_engines(run, workers, loop, seen):
     kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
     holds, and another thread in its place unless the run is stopping. seen: thread -> (call, ticks in it).
     """
+    stopping = run.stop.is_set()
+    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
         waiting = game is not None and game.asked > game.answered and workers[thread_id].is_alive()
         call = (game, game.asked) if waiting else None
         last, ticks = seen.get(thread_id, (None, 0))
         ticks = ticks + 1 if call is not None and call == last else 0
         seen[thread_id] = (call, ticks)
-        stopping = run.stop.is_set()
-        limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
         if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
             continue
         task = run.threads[thread_id]
