@@ -110,6 +110,8 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
       echo "   $name: evaluation stopped or failed, see $dir/eval.txt"; return 1
     fi
     mv "$dir/eval.tmp.episodes.csv" "$dir/eval.episodes.csv"   # one row per episode
+    sed 's/eval\.tmp\./eval./g' "$dir/eval.txt" > "$dir/eval.txt.tmp"  # eval.txt names the files they became
+    mv "$dir/eval.txt.tmp" "$dir/eval.txt"
     mv "$dir/eval.tmp.csv" "$dir/eval.csv"                     # the summary, last: the row's evaluation is done
   fi
 }
