@@ -1265,3 +1265,26 @@ def test_report_statistics_match_tables_and_a_hand_computation():
     ratio, flat = report.stopped_improving([[1, 2, 3, 10, 10.5], [1, 2, 3, 8, 9]])
     assert ratio == pytest.approx(1.08333, abs=1e-5) and flat
     assert report.stopped_improving([[1, 2, 3, 4, 5]]) == (pytest.approx(1.25), False)
+
+
+def test_report_table1_of_a_target_without_items(tmp_path, capsys):
+    sys.path.insert(0, os.path.join(HERE, "results", "paper"))
+    import report
+    # Navigate and Shoot counts kills only: its eval.csv has no items columns
+    kinds = {}
+    for name, frags in (("s+none", (2, 4)), ("s+c", (4, 8))):
+        for seed, frag in enumerate(frags, 1):
+            path = tmp_path / f"{name}-seed{seed}"
+            path.mkdir()
+            (path / "config.json").write_text(json.dumps({"thresholds": {"s": 1000}}))
+            (path / "row.txt").write_text("commit abc1234\n")
+            (path / "eval.csv").write_text("episodes,kills_mean,kills_std\n4,%d,2.0\n" % frag)
+            kinds.setdefault(name, []).append((seed, str(path)))
+    report.table1(kinds, target="s")
+    out = capsys.readouterr().out
+    assert "s+none, over seeds" in out and "Items" not in out.split("ratio to")[1]
+    # logs ln2 x (2, 3) against ln2 x (1, 2): difference ln2, se ln2 / sqrt 2, df 2, t 4.3027; p = 1 - 1/sqrt 2
+    half = 4.3027 / math.sqrt(2)
+    line = next(row for row in out.splitlines() if row.startswith("  s+c Frag"))
+    assert f"2.00 (geometric 2.00 [{2 ** (1 - half):.2f}, {2 ** (1 + half):.2f}] p = 0.29)" in line
+    assert "not distinguished from 1" in line

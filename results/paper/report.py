@@ -123,12 +123,15 @@ def verdict(interval, paper, why="one seed"):
 
 
 def evaluation(path):
-    """An eval.csv's Frag and Items means, and the text 'mean +- standard error' of each over its episodes."""
+    """An eval.csv's Frag and Items means (None where its task does not count one), and the text
+    'mean +- standard error' of each over its episodes."""
     with open(path, newline="") as f:
         r = next(csv.DictReader(f))
     n = int(r["episodes"])
-    cells = [f"{float(r[m + '_mean']):7.2f} +- {float(r[m + '_std']) / n ** .5:4.2f}" for m in ("kills", "items")]
-    return n, float(r["kills_mean"]), float(r["items_mean"]), " ".join(cells)
+    means = [float(r[m + "_mean"]) if m + "_mean" in r else None for m in ("kills", "items")]
+    cells = [f"{float(r[m + '_mean']):7.2f} +- {float(r[m + '_std']) / n ** .5:4.2f}" if mean is not None
+             else f"{'-':>15s}" for m, mean in zip(("kills", "items"), means)]
+    return n, means[0], means[1], " ".join(cells)
 
 
 def table1(kinds, target="battle", control=None):
@@ -162,12 +165,13 @@ def table1(kinds, target="battle", control=None):
             per_seed.append((frag, items))
             commits.setdefault(subtasks, set()).add(info.get("commit", "-").split()[0])
         if per_seed:
-            frags, items = np.array(per_seed).T
+            # a measure the target does not count (None) has no mean, no ratio and no verdict
+            columns = [None if None in v else np.array(v, dtype=float) for v in zip(*per_seed)]
             sd = lambda v: f"{v.std(ddof=1):.2f}" if len(v) > 1 else "-"   # noqa: E731
+            cells = [f"{v.mean():7.2f} sd {sd(v):>5s}" if v is not None else f"{'-':>15s}" for v in columns]
             label = name + (" (control)" if subtasks == "control" else "")
-            print(f"{label + ', over seeds':24s} {'':4s} {'':8s} {frags.mean():7.2f} sd {sd(frags):>5s}"
-                  f" {items.mean():7.2f} sd {sd(items):>5s}   ({len(per_seed)} seeds)")
-            means[subtasks] = (frags, items)
+            print(f"{label + ', over seeds':24s} {'':4s} {'':8s} {' '.join(cells)}   ({len(per_seed)} seeds)")
+            means[subtasks] = columns
     print()
     for base, title in (("none", f"{target} alone (16 threads)"), ("control", f"the control ({target} alone, 8 threads)")):
         if base not in means or len(means) < 2:
@@ -180,6 +184,8 @@ def table1(kinds, target="battle", control=None):
                 continue
             for k, label in ((0, "Frag"), (1, "Items")):
                 a, b = means[subtasks][k], means[base][k]
+                if a is None or b is None:
+                    continue
                 ratio, geometric, interval, p = ratio_interval(a, b)
                 paper = PAPER_TABLE1[subtasks][k] / PAPER_TABLE1["none"][k]
                 detail = (f"(geometric {geometric:.2f} [{interval[0]:.2f}, {interval[1]:.2f}] p = {p:.2f})"
@@ -199,7 +205,9 @@ def by_fifths(title, groups, task, measures):
         with_episodes = [(seed, *episodes(path, task)) for seed, path in members]
         if any(len(t_i) for _, t_i, _ in with_episodes):
             runs[label] = [run for run in with_episodes if len(run[1])]
-    if not runs:
+    measures = [m for m in measures if any(r.get(m) for members in runs.values() for _, _, rows in members
+                                           for r in rows)]        # what the task counts (s: no items)
+    if not runs or not measures:
         return {}
     end = min(int(t_i[-1]) for members in runs.values() for _, t_i, _ in members)
     print(f"## {title}")
@@ -318,6 +326,8 @@ def main(out, target="battle", control=None):
         print(f"Budget rule: {target} alone's Frag (kills), mean of its seeds, last fifth / fourth fifth = "
               f"{ratio:.3f}, {words}\n")
     for task in ("c", "cn", "s"):
+        if task == target:                          # a slave is another task than the target
+            continue
         by_fifths(f"Figure 5: {task} alone and as a slave of {target}, at equal T_i",
                   pick(f"{task}+none", f"{target}+c+cn+s"), task, [msc.TASKS[task]["curve"]])
     by_fifths("Figure 6: cn alone, with c, with s, at equal T_i", pick("cn+none", "cn+c", "cn+s"), "cn", ["length"])
