@@ -174,7 +174,7 @@ def table1(kinds, target="battle", control=None):
             means[subtasks] = columns
     print()
     for base, title in (("none", f"{target} alone (16 threads)"), ("control", f"the control ({target} alone, 8 threads)")):
-        if base not in means or len(means) < 2:
+        if base not in means or len(means) < 2 or all(v is None for v in means[base]):   # c, cn: neither
             continue
         print(f"ratio to {title}: mean over seeds / mean over seeds; then the ratio of geometric means with its "
               "95% interval (Welch on the log of the seed means) and p (Welch, two-sided); the verdict follows "
@@ -220,7 +220,8 @@ def by_fifths(title, groups, task, measures):
             cells, table = [], []
             for _, t_i, rows in members:
                 table.append([np.mean(inside) if inside else np.nan for inside in
-                              ([float(r[measure]) for t, r in zip(t_i, rows) if k * end / 5 < t <= (k + 1) * end / 5]
+                              ([float(r[measure]) for t, r in zip(t_i, rows)
+                                if r[measure] and k * end / 5 < t <= (k + 1) * end / 5]
                                for k in range(5))])
             seed_values[label, measure] = np.array(table)
             for k in range(5):
