@@ -129,8 +129,8 @@ def evaluation(path):
         r = next(csv.DictReader(f))
     n = int(r["episodes"])
     means = [float(r[m + "_mean"]) if m + "_mean" in r else None for m in ("kills", "items")]
-    cells = [f"{float(r[m + '_mean']):7.2f} +- {float(r[m + '_std']) / n ** .5:4.2f}" if mean is not None
-             else f"{'-':>15s}" for m, mean in zip(("kills", "items"), means)]
+    cells = [f"{mean:7.2f} +- {float(r[m + '_std']) / n ** .5:4.2f}" if mean is not None else f"{'-':>15s}"
+             for m, mean in zip(("kills", "items"), means)]
     return n, means[0], means[1], " ".join(cells)
 
 
