@@ -104,15 +104,13 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
       echo "   $name: no agent.pt to evaluate (the row finished before $target was in EVALUATE)"; return 1
     fi
     echo "== $(date -u +%FT%TZ) $name: evaluation, $EPISODES episodes"
-    rm -f "$dir/eval.tmp.csv" "$dir/eval.tmp.episodes.csv"
+    # --eval writes eval.episodes.csv, then eval.csv (the row's evaluation is done), each whole or not at all;
+    # an evaluation stopped between the two leaves episodes without a summary: play them again
+    rm -f "$dir/eval.episodes.csv"
     if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
-        --out "$dir/eval.tmp.csv" > "$dir/eval.txt" 2>&1; then
+        --out "$dir/eval.csv" > "$dir/eval.txt" 2>&1; then
       echo "   $name: evaluation stopped or failed, see $dir/eval.txt"; return 1
     fi
-    mv "$dir/eval.tmp.episodes.csv" "$dir/eval.episodes.csv"   # one row per episode
-    sed 's/eval\.tmp\./eval./g' "$dir/eval.txt" > "$dir/eval.txt.tmp"  # eval.txt names the files they became
-    mv "$dir/eval.txt.tmp" "$dir/eval.txt"
-    mv "$dir/eval.tmp.csv" "$dir/eval.csv"                     # the summary, last: the row's evaluation is done
   fi
 }
 

@@ -1229,11 +1229,12 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
         name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
         print(f"{name:60s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
-    for path, table in ((episodes_path(out), played), (out, rows)):
-        with open(path, "w", newline="") as f:
+    for path, table in ((episodes_path(out), played), (out, rows)):   # the table last: its file says "done"
+        with open(path + ".tmp", "w", newline="") as f:                  # renamed whole: never half a file
             writer = csv.DictWriter(f, list(table[0]))
             writer.writeheader()
             writer.writerows(table)
+        os.replace(path + ".tmp", path)
     print(f"table: {out}; episodes: {episodes_path(out)}")
     if record is not None:
         write_recording(screens, record, task)

@@ -651,8 +651,20 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     for row in rows:
         rewards = [float(e["reward"]) for e in episodes if e["checkpoint"] == row["checkpoint"]][:4]
         assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
+    assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
     with pytest.raises(SystemExit):                                # never overwrites a table
         msc.main(["--eval", ckpt, "--out", str(out)])
+    # stopped while writing the table: no half table that reads as a finished evaluation
+    class StoppedWriter(csv.DictWriter):
+        def writerows(self, rows):
+            if "checkpoint" in self.fieldnames and "episode" not in self.fieldnames:
+                raise KeyboardInterrupt
+            super().writerows(rows)
+    with monkeypatch.context() as patch, pytest.raises(KeyboardInterrupt):
+        patch.setattr(msc.csv, "DictWriter", StoppedWriter)
+        msc.main(["--eval", ckpt, "--episodes", "2", "--out", str(tmp_path / "stopped.csv")])
+    assert not (tmp_path / "stopped.csv").exists()
+    assert len(list(csv.DictReader(open(tmp_path / "stopped.episodes.csv")))) == 2
     os.remove(out)                                                 # nor the episodes beside it
     with pytest.raises(SystemExit):
         msc.main(["--eval", ckpt, "--out", str(out)])

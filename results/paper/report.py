@@ -289,10 +289,11 @@ def figures(kinds, out_dir, target="battle"):
         print("figures: skipped (matplotlib is not installed)")
         return
     t = target
+    slaves = [s for s in ("c", "cn", "s") if s != t]
     plans = [(f"fig4-{t}.png", [f"{t}+none", f"{t}+c+cn+s"], [t], None),
              (f"fig4-{t}-rows.png", [f"{t}+none", f"{t}+c", f"{t}+cn", f"{t}+s", f"{t}+c+cn+s"],
               [t], 1),                              # seed 1 of every kind
-             ("fig5-slaves.png", ["c+none", "cn+none", "s+none", f"{t}+c+cn+s"], ["c", "cn", "s"], None),
+             ("fig5-slaves.png", [f"{s}+none" for s in slaves] + [f"{t}+c+cn+s"], slaves, None),
              ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"], None)]
     for filename, names, tasks, only_seed in plans:
         chosen = [p for n in names for s, p in kinds.get(n, []) if only_seed in (None, s)]
