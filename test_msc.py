@@ -377,6 +377,152 @@ def test_flat_groups_are_the_parameters():
 
 
 # ---------------------------------------------------------------------------
+# Algorithm 1: one rollout of actor_learner against an independent computation
+# ---------------------------------------------------------------------------
+class RolloutGame:
+    """A scripted game: fixed frames and raw rewards, `length` steps to a terminal state (None: never); it
+    records the actions taken and sets run.stop at step `stop_at`, so actor_learner makes exactly one update."""
+    asked = answered = 0
+
+    def __init__(self, run, rewards, length, stop_at, seed=0):
+        self.run, self.rewards, self.length, self.stop_at = run, rewards, length, stop_at
+        rng = np.random.default_rng(seed)
+        self.screens = rng.integers(0, 256, (len(rewards) + 2, msc.HEIGHT, msc.WIDTH), dtype=np.uint8)
+        self.t, self.actions = 0, []
+
+    def reset(self, seed=None):
+        self.t = 0
+        return self.screens[0]
+
+    def step(self, action):
+        self.actions.append(int(action))
+        reward = self.rewards[self.t]
+        self.t += 1
+        if self.t == self.stop_at:
+            self.run.stop.set()
+        done = self.length is not None and self.t >= self.length
+        return reward, done, None if done else self.screens[self.t]
+
+    def measures(self):
+        return {}
+
+
+def by_hand_forward(p, stacks, h, c, task):
+    """Figure 2 written out with torch primitives: standardise each frame, four conv + ELU, LSTM gates, head."""
+    outputs = []
+    for stack in stacks:
+        x = stack.double().reshape(msc.FRAME_STACK, -1)
+        x = x - x.mean(1, keepdim=True)
+        x = x / (x.pow(2).sum(1, keepdim=True) / (x.shape[1] - 1)).sqrt().clamp(min=1.0)
+        x = x.reshape(1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH)
+        for w, b in p["convs"]:
+            x = F.elu(F.conv2d(x, w, b, stride=2, padding=1))
+        gates = x.reshape(1, -1) @ p["w_ih"].T + p["b_ih"] + h @ p["w_hh"].T + p["b_hh"]
+        i, f, g, o = gates.chunk(4, 1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        w, b = p["heads"][task]
+        outputs.append(h @ w.T + b)
+    out = torch.cat(outputs)
+    return out[:, :-1], out[:, -1]
+
+
+@pytest.mark.parametrize("case", ["t_max, bootstrapped, clipped", "terminal, unclipped"])
+def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
+    config = tiny_config(tmp_path, "--lr-perception", "2e-3", "--lr-heads", "5e-3")   # c master, s slave
+    config["thresholds"] = {"c": 5000, "s": 3000}          # T is annealed over 8,000, T_s over 3,000
+    bootstrapped = case.startswith("t_max")
+    n = msc.T_MAX if bootstrapped else 7
+    raw = [20.0 * (-1) ** k + 5 * k for k in range(n)] if bootstrapped else [float(k % 3) for k in range(n)]
+    run = msc.new_run(config, make_env=None)
+    game = RolloutGame(run, raw, None if bootstrapped else n, stop_at=n)
+    run.counters.update(T=1500, c=1200, s=300)
+    torch.manual_seed(7)
+    for opt in run.optimizers.values():                    # RMSProp's g as a long run leaves it, not zero
+        opt.g[0].uniform_(0.0, 0.05)
+    before = shared_pieces(run)
+    g_before = {k: o.g[0].clone() for k, o in run.optimizers.items()}
+    for local in run.local:                                # theta' is stale: the rollout must synchronise it
+        for param in local.net.parameters():
+            param.data.normal_()
+    msc.actor_learner(run, 1, "s", game, torch.Generator().manual_seed(11))
+
+    # By hand: the frames seen, the policy from theta (= theta'), its actions, eq. (1), the loss, the clip
+    stacks, stack = [], torch.from_numpy(np.repeat(game.screens[:1], msc.FRAME_STACK, 0))
+    for t in range(n + (1 if bootstrapped else 0)):
+        stacks.append(stack)
+        stack = torch.cat([stack[1:], torch.from_numpy(game.screens[t + 1:t + 2])])
+    def leaf(x):                                           # in float64: the code's float32 rounding shows
+        return x.double().requires_grad_()
+    leaves = {"convs": [(leaf(w), leaf(b)) for w, b in before["convs"]],
+              **{k: leaf(before[k]) for k in ("w_ih", "w_hh", "b_ih", "b_hh")},
+              "heads": {"s": tuple(leaf(x) for x in before["heads"]["s"])}}
+    zeros = torch.zeros(1, msc.LSTM_SIZE, dtype=torch.float64)
+    logits, values = by_hand_forward(leaves, stacks, zeros, zeros, "s")
+    replay = torch.Generator().manual_seed(11)             # a_t ~ pi(. | s_t), one draw a step
+    assert game.actions == [int(torch.multinomial(F.softmax(logits[t:t + 1].detach().float(), 1), 1, generator=replay))
+                            for t in range(n)]
+    R = float(values[n].detach()) if bootstrapped else 0.0          # V(s_t) of the state after the rollout, or 0
+    returns = []
+    for r in reversed(raw):
+        R = 0.01 * r + 0.99 * R                            # Shoot's reward scale 0.01, gamma 0.99
+        returns.insert(0, R)
+    returns = torch.tensor(returns, dtype=torch.float64)
+    log_pi = F.log_softmax(logits[:n], 1)
+    advantage = (returns - values[:n]).detach()
+    entropy = -(log_pi.exp() * log_pi).sum(1)
+    loss = (-(log_pi[torch.arange(n), torch.tensor(game.actions)] * advantage) - 0.01 * entropy
+            + 0.5 * (returns - values[:n]) ** 2).sum()
+    perception = [x for wb in leaves["convs"] for x in wb] + [leaves[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
+    grads = torch.autograd.grad(loss, perception + list(leaves["heads"]["s"]))
+    norm = float(torch.sqrt(sum((g ** 2).sum() for g in grads)))
+    assert (norm > 40) == bootstrapped, norm               # case A clips, case B does not
+    grads = [g * min(1.0, 40.0 / norm) for g in grads]   # g below: to 1e-3 relative, as torch's float32 norm of
+                                                         # 400k elements is off by about 5e-5 (d^2 doubles it)
+    eta_p = 2e-3 + (1e-4 - 2e-3) * (1500 + n) / 8000       # annealed with T over all thresholds
+    eta_s = 5e-3 + (1e-4 - 5e-3) * (300 + n) / 3000        # annealed with T_s over Threshold_s
+
+    def rmsprop(theta, g, d, eta):                         # eq. (5), then eq. (6)
+        g = 0.99 * g.double() + 0.01 * d * d
+        return theta.double() - eta * d / torch.sqrt(g + 0.1), g
+
+    after = shared_pieces(run)
+    old = [x for wb in before["convs"] for x in wb] + [before[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
+    new = [x for wb in after["convs"] for x in wb] + [after[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
+    g_p = split_like(g_before["perception"], old)
+    g_p_new = split_like(run.optimizers["perception"].g[0], old)
+    for theta, theta_new, g, g_new, d in zip(old, new, g_p, g_p_new, grads[:len(old)]):
+        expected, expected_g = rmsprop(theta, g, d, eta_p)
+        assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
+    g_s = split_like(g_before["s"], before["heads"]["s"])
+    g_s_new = split_like(run.optimizers["s"].g[0], before["heads"]["s"])
+    for theta, theta_new, g, g_new, d in zip(before["heads"]["s"], after["heads"]["s"], g_s, g_s_new, grads[len(old):]):
+        expected, expected_g = rmsprop(theta, g, d, eta_s)
+        assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
+        assert not torch.equal(theta_new, theta)           # the update landed in the shared theta
+    for theta, theta_new in zip(before["heads"]["c"], after["heads"]["c"]):   # the other head: untouched
+        assert torch.equal(theta, theta_new)
+    assert torch.equal(run.optimizers["c"].g[0], g_before["c"])
+    assert run.counters == {"T": 1500 + n, "c": 1200, "s": 300 + n}        # T and T_s advanced by n, T_c not
+
+
+def split_like(flat, tensors):
+    """A flat vector cut into the shapes of `tensors`, in order."""
+    return [x.view_as(t) for x, t in zip(flat.split([t.numel() for t in tensors]), tensors)]
+
+
+def shared_pieces(run):
+    """The shared theta by role (a copy): convs [(w, b)] x 4, the LSTM's four tensors, each head's (w, b)."""
+    net = msc.MasterSlaveNet({t: msc.TASKS[t]["n_actions"] for t in run.config["tasks"]})
+    for name, flat in msc.parameter_groups(net).items():
+        flat.copy_(run.shared[name])
+    lstm = {k: getattr(net.lstm, name).detach().clone() for k, name in
+            (("w_ih", "weight_ih_l0"), ("w_hh", "weight_hh_l0"), ("b_ih", "bias_ih_l0"), ("b_hh", "bias_hh_l0"))}
+    return {"convs": [(c.weight.detach().clone(), c.bias.detach().clone()) for c in net.convs], **lstm,
+            "heads": {t: (h.weight.detach().clone(), h.bias.detach().clone()) for t, h in net.heads.items()}}
+
+
+# ---------------------------------------------------------------------------
 # Learning: a short multi-thread run beats the random policy on the tiny environment
 # ---------------------------------------------------------------------------
 def test_master_slave_run_learns_the_cue_task(tmp_path):
