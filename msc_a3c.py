@@ -1,19 +1,293 @@
-"""Master-Slave Curriculum A3C: a one-file reference implementation.
+"""Master-Slave Curriculum A3C: a one-file reference implementation of
 
-Paper: "Master-Slave Curriculum Design for Reinforcement Learning".
-A master agent (the target task) and slave agents (subtasks with their own action
-spaces) are trained at once by asynchronous advantage actor-critic (A3C) threads that
-share one perception network (a four-layer CNN and an LSTM) and each own a decision
-network. Read it beside the paper: sections follow the paper's order and every
-equation is cited by number next to the line that computes it.
+    "Master-Slave Curriculum Design for Reinforcement Learning" (Wu, Zhang and Song, IJCAI 2018).
+
+A master agent (the target task) and slave agents (subtasks with action spaces of their own) are
+trained at once by asynchronous advantage actor-critic (A3C) threads that share one perception
+network (a four-layer CNN and an LSTM), each task keeping its own decision network.
+
+Part I, from here to the line "# Part II", is the paper: its settings, eq. (1)-(6), Figure 2's
+network, the shared RMSProp and learning rates of 3.4, and Algorithm 1, in the paper's order. An
+equation's number is at the line that computes it; an erratum or a deviation is said in one sentence
+at the line it concerns. Part II is the machinery that runs the method for real (games, threads,
+faults, checkpoints, evaluation, figures, benchmark, command line); Part I names nothing from it.
 
     python msc_a3c.py --target battle --subtasks c,cn,s      # train (Algorithm 1)
     python msc_a3c.py --eval RUN/checkpoint.pt --episodes 100 # evaluate (4.5)
 """
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per worker (set before torch loads)
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per worker thread (set before torch loads)
 
+import math
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ---------------------------------------------------------------------------
+# Settings (4.1 unless said otherwise)
+# ---------------------------------------------------------------------------
+GAMMA = 0.99            # discount factor
+RMS_ALPHA = 0.99        # RMSProp decay, eq. (5) (the paper calls it momentum)
+RMS_EPS = 0.1           # RMSProp epsilon (the paper's "exploration rate"), inside the square root of eq. (6)
+BETA = 0.01             # entropy regularisation strength, eq. (2)
+N_THREADS = 16
+T_MAX = 20              # agent steps per rollout
+FRAME_SKIP = 4          # m: game frames (tics) per agent step; an update every 80 frames
+LR_LOW, LR_HIGH = 1e-4, 1e-2   # 3.4: initial rates drawn from LogUniform(1e-4, 1e-2) with --lr-sample
+LR_PERCEPTION = 1e-3    # deviation: a fixed initial eta^p by default, the draw's geometric middle (README)
+LR_HEADS = 1e-2         # deviation: a fixed initial eta_i^d for every head, likewise measured (README)
+LR_FINAL = 1e-4         # 3.4: every rate is annealed linearly to 1e-4
+DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given (the paper gives none)
+
+FRAME_STACK = 4         # 3.3: the input is the last four frames
+HEIGHT = WIDTH = 40     # deviation: the paper gives no input size; 40x40 grey, pooled from the screen (README)
+CONV_CHANNELS = 32      # the paper gives no layer sizes: 32 channels of 3x3, stride 2, as in A3C's Atari nets
+LSTM_SIZE = 256
+GRAD_CLIP = 40.0        # deviation: a rollout's gradient is scaled to a global norm of at most 40 (README)
+
+# ---------------------------------------------------------------------------
+# 3.1 Preliminaries: A3C
+# ---------------------------------------------------------------------------
+def n_step_returns(rewards, bootstrap, gamma=GAMMA):
+    """Eq. (1) for every step of a rollout, computed backwards as in Algorithm 1."""
+    returns = np.empty(len(rewards), dtype=np.float32)
+    R = float(bootstrap)             # 0 for a terminal state, else V(s_t)
+    for i in range(len(rewards) - 1, -1, -1):
+        R = rewards[i] + gamma * R   # Algorithm 1: R <- r_i + gamma R
+        returns[i] = R
+    return returns
+
+
+def a3c_loss(logits, values, actions, returns, beta=BETA):
+    """A loss whose gradient descent is the ascent of eq. (2)-(3) and the descent of eq. (4), summed over a rollout."""
+    log_pi = F.log_softmax(logits, dim=1)
+    entropy = -(log_pi.exp() * log_pi).sum(1)                          # H(pi(s_t))
+    advantage = returns - values.detach()                              # R_t - V(s_t), a constant for the actor
+    log_pi_a = log_pi.gather(1, actions[:, None])[:, 0]                # log pi(a_t | s_t)
+    # Eq. (2)-(3), negated for descent. Erratum: eq. (3) leaves beta's term outside eta; here eta scales both.
+    policy_loss = -(log_pi_a * advantage).sum() - beta * entropy.sum()
+    # Eq. (4), whose "+ eta grad (R - V)^2" would climb the error: descend it, with the usual 1/2.
+    value_loss = 0.5 * (returns - values).pow(2).sum()
+    return policy_loss + value_loss
+
+
+# ---------------------------------------------------------------------------
+# 3.2 Curriculum design: a target task and its subtasks
+# ---------------------------------------------------------------------------
+# The target Battle (kill monsters, pick up medkits and ammunition in a maze; 6 actions) decomposes
+# into Collect Medkits (c: a square room, 3 actions), Collect Medkits and Navigate (cn: a maze, 3
+# actions) and Shoot (s: one monster, 6 actions), each a ViZDoom scenario in scenarios/ (4.1). All
+# Algorithm 1 asks of a task is its number of actions (the size of its head), its reward scale, and a
+# game that starts an episode and plays an agent step; Part II plays them (DoomTask).
+TARGET, SUBTASKS = "battle", ("c", "cn", "s")
+
+
+# ---------------------------------------------------------------------------
+# 3.3 Architecture design (Figure 2)
+# ---------------------------------------------------------------------------
+def standardise(frames):
+    """uint8 frames (n, 4, H, W) as floats, each frame to zero mean and unit variance (a flat frame stays flat)."""
+    x = frames.float().flatten(2)
+    # Deviation: the paper does not say how frames are scaled; per frame, brightness and contrast drop out
+    # (README). Written out: torch.std_mean took 43 us on one stack here, these lines 20 (the same values).
+    x = x - x.mean(2, keepdim=True)
+    std = (x.pow(2).sum(2, keepdim=True) / (x.shape[2] - 1)).sqrt_().clamp_(min=1.0)
+    # Channels-last: torch's CPU convolutions run twice as fast on it here at a batch of one.
+    return (x / std).view(frames.shape).contiguous(memory_format=torch.channels_last)
+
+
+class MasterSlaveNet(nn.Module):
+    """Figure 2: a shared perception network (a four-layer CNN, then an LSTM) and k decision networks."""
+
+    def __init__(self, action_sizes):
+        super().__init__()
+        layers, channels, side = [], FRAME_STACK, HEIGHT
+        for _ in range(4):
+            layers += [nn.Conv2d(channels, CONV_CHANNELS, 3, stride=2, padding=1), nn.ELU()]
+            channels, side = CONV_CHANNELS, (side + 1) // 2
+        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        self.lstm = nn.LSTM(CONV_CHANNELS * side * side, LSTM_SIZE)
+        # One decision network per task: the policy's logits over the task's own actions, then the value.
+        self.heads = nn.ModuleDict({task: nn.Linear(LSTM_SIZE, n + 1) for task, n in action_sizes.items()})
+        self.initialise()
+
+    @torch.no_grad()
+    def initialise(self):
+        """Deviation: orthogonal weights, zero biases (the paper is silent; README): features keep their spread."""
+        for conv in self.cnn[::2][:4]:
+            nn.init.orthogonal_(conv.weight, gain=math.sqrt(2))
+            conv.bias.zero_()
+        for weight in (self.lstm.weight_ih_l0, self.lstm.weight_hh_l0):
+            for gate in weight.split(LSTM_SIZE):           # input, forget, cell and output gates, one by one
+                nn.init.orthogonal_(gate)
+        self.lstm.bias_ih_l0.zero_()
+        self.lstm.bias_hh_l0.zero_()
+        for head in self.heads.values():
+            nn.init.orthogonal_(head.weight[:-1], gain=0.01)  # a near-uniform first policy
+            nn.init.orthogonal_(head.weight[-1:], gain=1.0)   # the value row
+            head.bias.zero_()
+
+    def perception(self):
+        """theta^p: the parameters of the CNN and the LSTM."""
+        return list(self.cnn.parameters()) + list(self.lstm.parameters())
+
+    def forward(self, frames, state, task):
+        """A rollout's frames (n, 4, H, W) from the LSTM state (h, c) at its start -> the policy logits (n, actions)
+        and values (n,) of `task`'s decision network, and the LSTM state after the last frame."""
+        out, state = self.lstm(self.cnn(standardise(frames)), state)
+        out = self.heads[task](out)
+        return out[:, :-1], out[:, -1], state
+
+    def act(self, frames, state, task, generator):
+        """a_t ~ pi(. | s_t) for one stack of frames (1, 4, H, W): only the playing task's head acts (3.3).
+
+        The same network as forward, through the LSTM's cell: nn.LSTM on a sequence of one takes four times as
+        long on CPU (a test shows the two give the same outputs).
+        """
+        lstm = self.lstm
+        h, c = torch.lstm_cell(self.cnn(standardise(frames)), state,
+                               lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        logits = self.heads[task](h)[:, :-1]
+        return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), (h, c)
+
+
+def zero_state():
+    """The LSTM state (h, c) at the start of an episode."""
+    return torch.zeros(1, LSTM_SIZE), torch.zeros(1, LSTM_SIZE)
+
+
+# ---------------------------------------------------------------------------
+# 3.4 Asynchronous learning strategy
+# ---------------------------------------------------------------------------
+def rmsprop_step(theta, g, d, lr, alpha, eps):
+    """One non-centred RMSProp step on theta, in place, with its running mean of squares g."""
+    g.mul_(alpha).addcmul_(d, d, value=1.0 - alpha)   # eq. (5)
+    theta.addcdiv_(d, g.add(eps).sqrt_(), value=-lr)  # eq. (6)
+
+
+class SharedRMSProp:
+    """RMSProp of eq. (5)-(6) for one network (perception or a head): its g is shared by all threads, lock-free."""
+
+    def __init__(self, theta, alpha=RMS_ALPHA, eps=RMS_EPS):
+        self.theta, self.alpha, self.eps = theta, alpha, eps
+        self.g = torch.zeros_like(theta)
+
+    def step(self, d, lr):
+        rmsprop_step(self.theta, self.g, d, lr, self.alpha, self.eps)
+
+
+def anneal(counter, initial, start, end, final=LR_FINAL):
+    """3.4: a rate annealed linearly from `initial` at counter `start` to `final` at `end`, then held."""
+    progress = min(max((counter - start) / (end - start), 0.0), 1.0)
+    return initial + (final - initial) * progress
+
+
+def log_uniform(rng, low=LR_LOW, high=LR_HIGH):
+    """3.4: an initial learning rate from LogUniform(low, high)."""
+    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
+
+
+def assign_threads(target, subtasks, n_threads):
+    """3.4: the master gets half the threads, the slaves share the rest as evenly as possible."""
+    if not subtasks:
+        return [target] * n_threads
+    n_master = min((n_threads + 1) // 2, n_threads - len(subtasks))
+    rest = n_threads - n_master
+    return [target] * n_master + [subtasks[j % len(subtasks)] for j in range(rest)]
+
+
+def thresholds(target, threads, master_steps):
+    """Threshold_i of Algorithm 1 (the paper sets none): the master's is --steps; a slave's scales with its threads,
+    so that every thread plays about as many steps."""
+    n_master = threads.count(target)
+    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
+
+
+def schedules(config):
+    """3.4's rates, as (initial, start, end) for anneal: eta^p with T over all thresholds, eta_i^d with T_i."""
+    return {"perception": (config["lr_perception"], 0, sum(config["thresholds"].values())),
+            **{t: (config["lr_heads"][t], 0, config["thresholds"][t]) for t in config["tasks"]}}
+
+
+# ---------------------------------------------------------------------------
+# Algorithm 1: Master-Slave Curriculum Learning (one actor-learner thread)
+# ---------------------------------------------------------------------------
+def actor_learner(run, thread_id, task, game, generator):
+    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i.
+
+    run holds the globals (Part II builds it): theta^p and theta_i^d (shared, flat vectors), their SharedRMSProp
+    (optimizers), the counters T and T_i, thresholds and rate schedules, and copies theta' of the network.
+    """
+    frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
+    actions = np.zeros(T_MAX, dtype=np.int64)
+    rewards = np.zeros(T_MAX, dtype=np.float32)
+    scale = run.config["reward_scale"][task]                 # c, cn and s: x0.01 (README, Deviations)
+    frames[0], state = game.reset(), zero_state()            # a new episode's stack repeats its first frame
+    episode_reward, episode_length = 0.0, 0
+    # Erratum: the paper's "while T_i <= Threshold_i"; T and T_i are shared by all threads of the task.
+    while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
+        # Deviation: theta' is one copy per rollout slot (cores + 2), not per thread; a rollout syncs it at its
+        # start and uses it only until its update, so the two are the same (Part II, RolloutSlots).
+        with run.slots as slot:
+            local = run.local[slot]                                   # thread-specific theta^p', theta_i^d'
+            local.flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
+            local.flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
+            start_state, done, n = state, False, 0                    # t_start = t
+            with torch.no_grad():                                     # acting needs no gradients
+                # Erratum: the paper's inner "while terminal s_t or t - t_start == t_max" is read as "until".
+                while not done and n < T_MAX and not run.stop.is_set():
+                    # Perform a_t according to pi(a_t | s_t; theta^p', theta_i^d')
+                    actions[n], state = local.net.act(torch.from_numpy(frames[n:n + 1]), state, task, generator)
+                    reward, done, frame = game.step(actions[n])       # r_t and s_t+1
+                    rewards[n] = reward * scale
+                    episode_reward += reward
+                    n += 1                                            # t <- t + 1
+                    if not done:
+                        frames[n, :-1], frames[n, -1] = frames[n - 1, 1:], frame
+            if n == 0:                                                # stopped before the first step
+                break
+            with run.lock:
+                # Erratum: the paper's "T <- T" is T <- T + 1; both are advanced by n once a rollout (the same sum).
+                run.counters["T"] += n
+                run.counters[task] += n                               # T_i <- T_i + 1 for each step
+                T, T_i = run.counters["T"], run.counters[task]
+            episode_length += n
+            # The rollout again with gradients: the CNN on all frames at once, the LSTM from the state saved at
+            # t_start; the same theta' throughout, so the same gradient as keeping the acting graph. A
+            # non-terminal s_t rides along for R.
+            m = n if done else n + 1
+            logits, values, _ = local.net(torch.from_numpy(frames[:m]), start_state, task)
+            # R = 0 for terminal s_t, else V(s_t). Deviation: an episode ended by its time limit counts as terminal.
+            R = 0.0 if done else values[n].item()
+            returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # for i in t-1 .. t_start: R <- r_i + gamma R
+            loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
+            # Accumulate d theta^p and d theta_i^d wrt eq. (3)-(4): one vector, perception first, then the head.
+            d_theta = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, local.params[task])])
+            norm = float(d_theta.norm())
+            if run.finite_gradient(thread_id, task, norm):            # a non-finite one is never applied
+                if norm > GRAD_CLIP:                                  # deviation: the clip (Settings)
+                    d_theta.mul_(GRAD_CLIP / norm)
+                d_perception, d_head = d_theta.split([local.flat["perception"].numel(), local.flat[task].numel()])
+                eta_p = anneal(T, *run.schedules["perception"])       # eta^p annealed with T
+                eta_i = anneal(T_i, *run.schedules[task])             # eta_i^d annealed with T_i
+                run.optimizers["perception"].step(d_perception, eta_p)   # asynchronous update of theta^p
+                run.optimizers[task].step(d_head, eta_i)                 # and of theta_i^d
+        if done:
+            run.log_episode(task, thread_id, episode_reward, episode_length, game.measures())
+            frames[0], state = game.reset(), zero_state()
+            episode_reward, episode_length = 0.0, 0
+        else:
+            frames[0] = frames[n]
+
+
+# ===========================================================================
+# Part II: the machinery that runs Part I for real
+# ===========================================================================
+# None of this is in the paper. Each piece says why it is needed to run Algorithm 1 for hours on any
+# machine: real games, 16 threads on few cores, engines that may die, Ctrl-C, resume, evaluation and figures.
 import argparse
 import collections
 import csv
@@ -23,7 +297,6 @@ import gzip
 import glob
 import hashlib
 import json
-import math
 import re
 import resource
 import signal
@@ -33,39 +306,14 @@ import threading
 import time
 import types
 import warnings
-from typing import List, Tuple
+from typing import Tuple
 
-import numpy as np
-import torch
-import torch.nn as nn
-import torch.nn.functional as F
 import vizdoom
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIOS = os.path.join(HERE, "scenarios")
-
-# ---------------------------------------------------------------------------
-# Settings (paper 4.1 unless said otherwise)
-# ---------------------------------------------------------------------------
-GAMMA = 0.99            # discount factor
-RMS_ALPHA = 0.99        # RMSProp decay, eq. (5)
-RMS_EPS = 0.1           # RMSProp epsilon, inside the square root of eq. (6)
-BETA = 0.01             # entropy regularisation strength, eq. (2)
-N_THREADS = 16
-T_MAX = 20              # agent steps per rollout
-FRAME_SKIP = 4          # m: game frames (tics) per agent step
-LR_LOW, LR_HIGH = 1e-4, 1e-2   # LogUniform range of the initial learning rates (3.4), drawn with --lr-sample
-LR_PERCEPTION = 1e-3           # default initial eta^p, chosen by measurement (README, Deviations)
-LR_HEADS = 1e-2                # default initial eta_i^d of every decision network, likewise
-LR_FINAL = 1e-4                # every rate is annealed linearly to this (3.4)
-MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1); --map-rewards drops it
-
-FRAME_STACK = 4                # input: the last four frames (3.3)
+MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1; DoomTask.step)
 SCREEN_H, SCREEN_W = 120, 160  # ViZDoom's smallest screen, in grey
-HEIGHT = WIDTH = 40            # the network's input: the screen averaged over 3x4 blocks
-CONV_CHANNELS = 32
-LSTM_SIZE = 256
-GRAD_CLIP = 40.0               # global norm of one rollout's gradient (a choice; see README)
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
 STEPS_PER_CORE = 600           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
@@ -77,7 +325,6 @@ STOP_STALL_SECONDS = 5         # the same while the run stops, every other threa
 TICK_SECONDS = 0.25            # run_workers' loop: the watchdog, the status line and the checkpoint timer
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
-DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 EVAL_THREADS = CORES           # --eval: games played at once
@@ -90,7 +337,6 @@ PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
 ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
-
 
 # What a dying or dead engine raises; the worker restarts its game on any of these.
 ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorException,
@@ -116,35 +362,7 @@ def compiled(fn):
 
 
 # ---------------------------------------------------------------------------
-# 3.1 Preliminaries: A3C
-# ---------------------------------------------------------------------------
-def n_step_returns(rewards, bootstrap, gamma=GAMMA):
-    """Eq. (1) for every step of a rollout, computed backwards as in Algorithm 1."""
-    returns = np.empty(len(rewards), dtype=np.float32)
-    R = float(bootstrap)             # 0 for a terminal state, else V(s_t)
-    for i in range(len(rewards) - 1, -1, -1):
-        R = rewards[i] + gamma * R   # Algorithm 1: R <- r_i + gamma R
-        returns[i] = R
-    return returns
-
-
-def a3c_loss(logits: torch.Tensor, values: torch.Tensor, actions: torch.Tensor, returns: torch.Tensor,
-             beta: float = BETA) -> torch.Tensor:
-    """A loss whose descent is the ascent of eq. (2)-(3) plus the descent of eq. (4), summed over a rollout."""
-    log_pi = F.log_softmax(logits, dim=1)
-    entropy = -(log_pi.exp() * log_pi).sum(1)                          # H(pi(s_t))
-    advantage = returns - values.detach()                              # R_t - V(s_t), a constant for the actor
-    log_pi_a = log_pi.gather(1, actions[:, None])[:, 0]                # log pi(a_t | s_t)
-    policy_loss = -(log_pi_a * advantage).sum() - beta * entropy.sum()  # eq. (2), (3)
-    value_loss = 0.5 * (returns - values).pow(2).sum()                 # eq. (4)
-    return policy_loss + value_loss
-
-
-A3C_LOSS = compiled(a3c_loss)
-
-
-# ---------------------------------------------------------------------------
-# 3.2 Curriculum design: the target task and its subtasks (tasks of 4.1)
+# Tasks and games
 # ---------------------------------------------------------------------------
 # A task is a ViZDoom config file: its map (doom_scenario_path), buttons (the head's actions),
 # timeout and rewards. TASKS adds what a cfg cannot say: a title, the maps of random starts, the
@@ -254,8 +472,8 @@ def restore_tasks(config):
 
 
 def pool_screen(screen: torch.Tensor) -> torch.Tensor:
-    """A 120x160 grey screen to the network's 40x40 input: the mean of each 3x4 block, floored (README,
-    Deviations). In torch, not numpy: numpy holds Python's GIL through these small sums, torch does not."""
+    """A 120x160 grey screen to the network's 40x40 input (a deviation: the paper gives no size): the mean of
+    each 3x4 block, floored. In torch, not numpy: numpy holds Python's GIL through these small sums, torch not."""
     return F.avg_pool2d(screen.unsqueeze(0).float(), (3, 4)).to(torch.uint8)[0]
 
 
@@ -330,6 +548,7 @@ class DoomTask:
             levels = [self.game.get_game_variable(v) for v in self.rising]
             if any(now > before for now, before in zip(levels, self.levels)):   # only a pickup raises them
                 self.pickups += 1
+                # Deviation: c and cn pay a medkit bonus beside the map's reward for living (README).
                 reward += self.pickup_reward
             self.levels = levels
         if self.game.is_episode_finished():
@@ -352,424 +571,17 @@ class DoomTask:
         kill_engine(*self.engine)
 
 
-# ---------------------------------------------------------------------------
-# 3.3 Architecture design (Figure 2)
-# ---------------------------------------------------------------------------
-def cnn_features(frames: torch.Tensor, convs: List[torch.Tensor]) -> torch.Tensor:
-    """The four-layer CNN on uint8 frames (B, 4, H, W) -> features (B, F); convs: each layer's weight, bias."""
-    x = frames.float().flatten(2)
-    # Each frame to zero mean and unit variance (README, Deviations); a flat frame stays flat. Written out:
-    # torch.std_mean took 43 us on one stack here, these lines 20 (the same values to 3e-7).
-    x = x - x.mean(2, keepdim=True)
-    std = (x.pow(2).sum(2, keepdim=True) / (x.shape[2] - 1)).sqrt_().clamp_(min=1.0)
-    # Channels-last: torch's CPU convolutions run faster on it here (2x at batch 1; README, Throughput).
-    x = (x / std).view(frames.shape).contiguous(memory_format=torch.channels_last)
-    for i in range(len(convs) // 2):
-        x = F.elu(F.conv2d(x, convs[2 * i], convs[2 * i + 1], stride=2, padding=1))
-    return x.flatten(1)
+def training_games(config):
+    """The run's games: DoomTask paying each task's medkit bonus of config (none for runs made before it)."""
+    bonus = config.get("medkit_bonus", {})
+    return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
 
 
-def policy_step(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: List[torch.Tensor],
-                lstm: List[torch.Tensor], head: List[torch.Tensor],
-                generator: torch.Generator) -> Tuple[int, torch.Tensor, torch.Tensor]:
-    """One acting step: perception network, then the head's policy, then a_t ~ pi(. | s_t) -> (a_t, h, c)."""
-    h, c = torch.lstm_cell(cnn_features(frames, convs), [h, c], lstm[0], lstm[1], lstm[2], lstm[3])
-    logits = F.linear(h, head[0][:-1], head[1][:-1])            # the policy rows of the decision network
-    return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), h, c
-
-
-POLICY_STEP = compiled(policy_step)
-
-
-def rollout_outputs(frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor, convs: List[torch.Tensor],
-                    lstm: List[torch.Tensor], head: List[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The perception network over a rollout's frames (n, 4, H, W) from the LSTM state (h, c) at its start,
-    then the head's decision network -> (policy logits (n, actions), values (n,)). One nn.LSTM call."""
-    features = cnn_features(frames, convs).unsqueeze(1)
-    out, _, _ = torch.lstm(features, [h.unsqueeze(0), c.unsqueeze(0)], lstm, True, 1, 0.0, True, False, False)
-    out = F.linear(out[:, 0], head[0], head[1])
-    return out[:, :-1], out[:, -1]
-
-
-ROLLOUT_OUTPUTS = compiled(rollout_outputs)
-
-
-def compiled_path():
-    """What the run prints: which path acting and pooling take."""
-    if any(fn is plain for fn, plain in ((POLICY_STEP, policy_step), (POOL_SCREEN, pool_screen),
-                                         (ROLLOUT_OUTPUTS, rollout_outputs), (A3C_LOSS, a3c_loss),
-                                         (RMSPROP_STEP, rmsprop_step), (FLAT_GRADIENT, flat_gradient))):
-        return "acting: eager (this torch cannot compile it with TorchScript)"
-    return "acting: TorchScript"
-
-
-class MasterSlaveNet(nn.Module):
-    """Figure 2: a shared perception network (four-layer CNN, then LSTM) and k decision networks."""
-
-    def __init__(self, action_sizes):
-        super().__init__()
-        channels = [FRAME_STACK] + [CONV_CHANNELS] * 4
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(channels, channels[1:]))
-        side = HEIGHT
-        for _ in self.convs:
-            side = (side + 1) // 2
-        self.lstm = nn.LSTM(CONV_CHANNELS * side * side, LSTM_SIZE)
-        # One decision network per task: policy logits over its own actions, then the value.
-        self.heads = nn.ModuleDict({t: nn.Linear(LSTM_SIZE, n + 1) for t, n in action_sizes.items()})
-        self.initialise()
-        # The same tensors as plain lists, the form policy_step takes.
-        self.conv_params = [p for conv in self.convs for p in (conv.weight, conv.bias)]
-        self.lstm_params = [self.lstm.weight_ih_l0, self.lstm.weight_hh_l0, self.lstm.bias_ih_l0, self.lstm.bias_hh_l0]
-        self.head_params = {t: [head.weight, head.bias] for t, head in self.heads.items()}
-
-    @torch.no_grad()
-    def initialise(self):
-        """Orthogonal weights, zero biases (README, Deviations): features keep their spread through the layers."""
-        for conv in self.convs:
-            nn.init.orthogonal_(conv.weight, gain=math.sqrt(2))
-            conv.bias.zero_()
-        for weight in (self.lstm.weight_ih_l0, self.lstm.weight_hh_l0):
-            for gate in weight.split(LSTM_SIZE):           # input, forget, cell and output gates, one by one
-                nn.init.orthogonal_(gate)
-        self.lstm.bias_ih_l0.zero_()
-        self.lstm.bias_hh_l0.zero_()
-        for head in self.heads.values():
-            nn.init.orthogonal_(head.weight[:-1], gain=0.01)  # a near-uniform first policy
-            nn.init.orthogonal_(head.weight[-1:], gain=1.0)   # the value row
-            head.bias.zero_()
-
-    def perception(self):
-        return list(self.convs.parameters()) + list(self.lstm.parameters())
-
-
-def zero_state():
-    """The LSTM state (h, c) at the start of an episode."""
-    return torch.zeros(1, LSTM_SIZE), torch.zeros(1, LSTM_SIZE)
-
-
-def act(net, frames, state, task, generator):
-    """Sample a_t from pi(. | s_t) of `task`'s head, the only one that acts (3.3) -> (a_t, new LSTM state)."""
-    action, h, c = POLICY_STEP(frames, state[0], state[1], net.conv_params, net.lstm_params,
-                               net.head_params[task], generator)
-    return action, (h, c)
-
-
-def flatten_into(params):
-    """Make `params` views of one new contiguous vector, so syncs and updates are single tensor ops."""
-    flat = torch.cat([p.detach().reshape(-1) for p in params])
-    offset = 0
-    for p in params:
-        p.data = flat[offset:offset + p.numel()].view_as(p)
-        offset += p.numel()
-    return flat
-
-
-def parameter_groups(net):
-    """The networks of section 3.4, each as one flat vector: 'perception' and one per task head."""
-    groups = {"perception": flatten_into(net.perception())}
-    for task, head in net.heads.items():
-        groups[task] = flatten_into(list(head.parameters()))
-    return groups
 
 
 # ---------------------------------------------------------------------------
-# 3.4 Asynchronous learning strategy
+# Engine processes: found, watched and never left behind
 # ---------------------------------------------------------------------------
-def rmsprop_step(theta: torch.Tensor, g: torch.Tensor, d: torch.Tensor, lr: float, alpha: float, eps: float):
-    """One non-centred RMSProp step on theta, in place, with its running mean of squares g."""
-    g.mul_(alpha).addcmul_(d, d, value=1.0 - alpha)   # eq. (5)
-    theta.addcdiv_(d, g.add(eps).sqrt_(), value=-lr)  # eq. (6)
-
-
-RMSPROP_STEP = compiled(rmsprop_step)
-
-
-class SharedRMSProp:
-    """Non-centred RMSProp of eq. (5)-(6); its statistics g are shared by all threads, lock-free."""
-
-    def __init__(self, params, alpha=RMS_ALPHA, eps=RMS_EPS):
-        self.params, self.alpha, self.eps = list(params), alpha, eps
-        self.g = [torch.zeros_like(p) for p in self.params]
-
-    def step(self, grads, lr):
-        for theta, g, d in zip(self.params, self.g, grads):
-            RMSPROP_STEP(theta, g, d, lr, self.alpha, self.eps)
-
-
-def anneal(initial, counter, threshold, final=LR_FINAL):
-    """Section 3.4: a rate annealed linearly from `initial` to `final` as counter goes 0 -> threshold."""
-    progress = min(max(counter / threshold, 0.0), 1.0)
-    return initial + (final - initial) * progress
-
-
-def log_uniform(rng, low=LR_LOW, high=LR_HIGH):
-    """Section 3.4: an initial learning rate from LogUniform(low, high)."""
-    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
-
-
-def assign_threads(target, subtasks, n_threads):
-    """Section 3.4: the master gets half the threads, the slaves share the rest as evenly as possible."""
-    if not subtasks:
-        return [target] * n_threads
-    n_master = min((n_threads + 1) // 2, n_threads - len(subtasks))
-    rest = n_threads - n_master
-    return [target] * n_master + [subtasks[j % len(subtasks)] for j in range(rest)]
-
-
-def thresholds(target, threads, master_steps):
-    """Threshold_i of Algorithm 1: the master's is --steps; a slave's scales with its share of threads."""
-    n_master = threads.count(target)
-    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
-
-
-# ---------------------------------------------------------------------------
-# Algorithm 1: Master-Slave Curriculum Learning (one actor-learner thread)
-# ---------------------------------------------------------------------------
-def actor_learner(run, thread_id, task, game, generator):
-    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i."""
-    frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
-    actions = np.zeros(T_MAX, dtype=np.int64)
-    rewards = np.zeros(T_MAX, dtype=np.float32)
-    scale = TASKS[task]["reward_scale"]
-    frames[0], state = game.reset(), zero_state()    # a new episode's stack repeats its first frame
-    episode_reward, episode_length = 0.0, 0
-    while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
-        with run.slots as slot:                                       # this thread's turn (see RolloutSlots)
-            local = run.local[slot]                                   # thread-specific theta^p', theta_i^d'
-            local.flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
-            local.flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
-            start_state, done, n = state, False, 0                    # t_start = t
-            with torch.no_grad():                                     # acting needs no gradients
-                while not done and n < T_MAX and not run.stop.is_set():  # until terminal s_t or t - t_start == t_max
-                    # a_t from pi(a_t | s_t; theta^p', theta_i^d')
-                    actions[n], state = act(local.net, torch.from_numpy(frames[n:n + 1]), state, task, generator)
-                    reward, done, frame = game.step(actions[n])       # r_t and s_t+1
-                    rewards[n] = reward * scale
-                    episode_reward += reward
-                    n += 1                                            # t <- t + 1
-                    if not done:
-                        frames[n, :-1], frames[n, -1] = frames[n - 1, 1:], frame
-            if n == 0:                                                # stopped before the first step
-                break
-            with run.lock:
-                run.counters["T"] += n                                # T <- T + 1 for each step
-                run.counters[task] += n                               # T_i <- T_i + 1 likewise
-                T, T_i = run.counters["T"], run.counters[task]
-            episode_length += n
-            # Recompute the rollout with gradients: the CNN on all frames at once, the LSTM unrolled from
-            # the state saved at t_start. Same theta' throughout, so the same gradient as keeping the acting
-            # graph. A non-terminal s_t rides along for R.
-            m = n if done else n + 1
-            logits, values = ROLLOUT_OUTPUTS(torch.from_numpy(frames[:m]), *start_state, local.net.conv_params,
-                                             local.net.lstm_params, local.net.head_params[task])
-            R = 0.0 if done else values[n].item()                     # R = 0 for terminal s_t, else V(s_t)
-            returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # the backward loop R <- r_i + gamma R
-            loss = A3C_LOSS(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
-            grads = checked_gradient(run, thread_id, task, torch.autograd.grad(loss, local.params[task]))  # d theta
-            if grads is not None:
-                d_perception, d_head = grads.split([local.flat["perception"].numel(), local.flat[task].numel()])
-                eta_p = anneal(run.config["lr_perception"], T, run.total_steps)
-                eta_i = anneal(run.config["lr_heads"][task], T_i, run.thresholds[task])
-                run.optimizers["perception"].step([d_perception], eta_p)   # asynchronous update of theta^p
-                run.optimizers[task].step([d_head], eta_i)                 # and of theta_i^d
-        if done:
-            run.log_episode(task, thread_id, episode_reward, episode_length, game.measures())
-            frames[0], state = game.reset(), zero_state()
-            episode_reward, episode_length = 0.0, 0
-        else:
-            frames[0] = frames[n]
-
-
-# ---------------------------------------------------------------------------
-# The run's machinery: threads, games, faults and signals
-# ---------------------------------------------------------------------------
-# None of this is in the paper. Each piece says why it is needed to run Algorithm 1 for hours on any
-# machine: 16 threads on few cores, engines that may die, and Ctrl-C.
-
-class RolloutSlots:
-    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served.
-
-    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'.
-    """
-
-    def __init__(self, n):
-        self.free, self.mutex, self.waiting = list(range(n)), threading.Lock(), collections.deque()
-        self.held = {}                   # thread -> its slot
-
-    def __enter__(self):
-        with self.mutex:
-            if self.free:
-                slot = self.held[threading.get_ident()] = self.free.pop()
-                return slot
-            turn = [threading.Lock(), None]
-            turn[0].acquire()
-            self.waiting.append(turn)
-        turn[0].acquire()                # released by the thread that hands its slot over, in turn[1]
-        self.held[threading.get_ident()] = turn[1]
-        return turn[1]
-
-    def __exit__(self, *exc):
-        with self.mutex:
-            self.hand_over(self.held.pop(threading.get_ident()))
-
-    def hand_over(self, slot):
-        """Give `slot` to the first thread waiting, or free it (with the mutex held)."""
-        if self.waiting:
-            turn = self.waiting.popleft()
-            turn[1] = slot
-            turn[0].release()
-        else:
-            self.free.append(slot)
-
-    def add(self, slot):
-        """One more slot, numbered `slot`: in place of one that a thread left behind by watch_engines holds."""
-        with self.mutex:
-            self.hand_over(slot)
-
-
-def batch_scheduling():
-    """Linux: mark this thread, and the engine it starts, as a batch job, preempted less on wake-ups."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (AttributeError, OSError):      # not Linux, or a sandbox that refuses it: only slower
-        pass
-
-
-def limit_malloc_arenas(n=MALLOC_ARENAS):
-    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
-    try:
-        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
-    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
-        pass
-
-
-def start_game(make_env, task, seed, stop):
-    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
-    for attempt in range(1, MAX_GAME_STARTS + 1):
-        try:
-            return make_env(task, seed + attempt - 1)
-        except ENGINE_ERRORS as error:
-            if attempt == MAX_GAME_STARTS or stop.is_set():
-                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
-            time.sleep(0.5)
-
-
-def close_quietly(env):
-    """Close a game whose engine may already be dead."""
-    try:
-        env.close()
-    except ENGINE_ERRORS:
-        pass
-
-
-def worker(run, thread_id, task, loop=None, replaced=False):
-    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's).
-
-    A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
-    progress is dropped); any other error is recorded and stops the whole run. replaced: started again by
-    watch_engines, with new seeds.
-    """
-    torch.set_num_threads(1)
-    batch_scheduling()
-    seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
-    if replaced:
-        seed += 7919 * run.restarts[task]
-    generator = torch.Generator().manual_seed(seed)
-    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
-        generator.set_state(run.rng_states[thread_id])
-    run.generators[thread_id] = generator
-    game = None
-    try:
-        game = run.games[thread_id] = start_game(run.make_env, task, seed, run.stop)
-        with run.lock:
-            run.ready += 1
-        while True:
-            try:
-                return (loop or actor_learner)(run, thread_id, task, game, generator)
-            except ENGINE_ERRORS as error:
-                with run.lock:                      # claim the restart, or see watch_engines' claim
-                    mine = run.games[thread_id] is game and not run.stop.is_set()
-                    if mine:
-                        run.games[thread_id] = None
-                        run.restarts[task] += 1
-                if not mine:                        # stopping (Ctrl-C reaches the engines too), or replaced
-                    return
-                close_quietly(game)
-                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
-                      file=sys.stderr, flush=True)
-                game = run.games[thread_id] = start_game(run.make_env, task, seed + 7919 * run.restarts[task],
-                                                         run.stop)
-    except BaseException as error:                                    # noqa: BLE001 - reported by main
-        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
-        run.stop.set()
-    finally:
-        if game is not None:
-            close_quietly(game)
-
-
-def watch_engines(run, workers, loop, seen):
-    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine.
-
-    An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
-    good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
-    kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
-    holds, and another thread in its place unless the run is stopping. seen: thread -> (call, ticks in it).
-    """
-    stopping = run.stop.is_set()
-    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
-    for thread_id, game in list(run.games.items()):
-        waiting = game is not None and game.asked > game.answered and workers[thread_id].is_alive()
-        call = (game, game.asked) if waiting else None
-        last, ticks = seen.get(thread_id, (None, 0))
-        ticks = ticks + 1 if call is not None and call == last else 0
-        seen[thread_id] = (call, ticks)
-        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
-            continue
-        task = run.threads[thread_id]
-        with run.lock:
-            if run.games[thread_id] is not game:      # its worker claimed it first, after an engine error
-                continue
-            run.games[thread_id] = None               # so the old thread leaves if it ever wakes
-            if not stopping:
-                run.restarts[task] += 1
-        print(f"thread {thread_id} ({task}): its engine has not answered for {limit} s; killing it"
-              + ("" if stopping else " and starting the thread again"), file=sys.stderr, flush=True)
-        if workers[thread_id].ident in run.slots.held:
-            run.local.append(local_network(run.config["tasks"]))
-            run.slots.add(len(run.local) - 1)
-        game.kill()
-        if stopping:
-            del workers[thread_id]                    # nothing to wait for
-        else:
-            workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
-
-
-def flat_gradient(grads: List[torch.Tensor]) -> Tuple[torch.Tensor, float]:
-    """The gradients as one vector, and its norm."""
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    return flat, float(flat.norm())
-
-
-FLAT_GRADIENT = compiled(flat_gradient)
-
-
-def checked_gradient(run, thread_id, task, grads):
-    """The rollout's gradient as one vector, scaled to a global norm of at most GRAD_CLIP; None if not finite.
-
-    A non-finite gradient is never applied and is counted; MAX_BAD_UPDATES in a row in a thread stop the run.
-    """
-    flat, norm = FLAT_GRADIENT(grads)
-    if math.isfinite(norm):
-        run.bad_in_a_row[thread_id] = 0
-        return flat.mul_(GRAD_CLIP / norm) if norm > GRAD_CLIP else flat
-    run.bad_in_a_row[thread_id] += 1
-    with run.lock:
-        run.bad_updates[task] += 1
-    if run.bad_in_a_row[thread_id] >= MAX_BAD_UPDATES:
-        raise FloatingPointError(f"{run.bad_in_a_row[thread_id]} non-finite gradients in a row")
-    return None
-
-
 def engine_pid(instance_id):
     """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
     helper thread of ViZDoom's, so every thread's children are searched), or None."""
@@ -889,91 +701,280 @@ def quit_at_once(signum, _frame):
     os._exit(128 + signum)
 
 
+
+
 # ---------------------------------------------------------------------------
-# The run: shared weights, counters, logs and checkpoints
+# The run: the network compiled, shared weights, rollout slots, worker threads
 # ---------------------------------------------------------------------------
+class OneTask(nn.Module):
+    """MasterSlaveNet's forward and act for one task, as TorchScript compiles them (the same lines, typed):
+    TorchScript cannot pick a head by a name known only at run time, so each task has a module of its own
+    over the same layers. Tests check both against the plain module, bit for bit."""
+
+    def __init__(self, net, task):
+        super().__init__()
+        self.cnn, self.lstm, self.head = net.cnn, net.lstm, net.heads[task]
+
+    def forward(self, frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+        out, (h, c) = self.lstm(self.cnn(standardise(frames)), (h, c))
+        out = self.head(out)
+        return out[:, :-1], out[:, -1], h, c
+
+    @torch.jit.export
+    def act(self, frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
+            generator: torch.Generator) -> Tuple[int, torch.Tensor, torch.Tensor]:
+        lstm = self.lstm
+        h, c = torch.lstm_cell(self.cnn(standardise(frames)), [h, c],
+                               lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        logits = self.head(h)[:, :-1]
+        return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), h, c
+
+
+class CompiledNet(MasterSlaveNet):
+    """MasterSlaveNet whose forward and act are one TorchScript call each, run in C++ without Python's GIL: with
+    16 threads on 2 cores, 1.2 times the plain module's speed (README, Throughput). Compile after flattening."""
+
+    def compile(self):
+        self.compiled = {task: compiled(OneTask(self, task)) for task in self.heads}
+        return self
+
+    def forward(self, frames, state, task):
+        logits, values, h, c = self.compiled[task](frames, *state)
+        return logits, values, (h, c)
+
+    def act(self, frames, state, task, generator):
+        action, h, c = self.compiled[task].act(frames, *state, generator)
+        return action, (h, c)
+
+
+@functools.lru_cache(maxsize=None)
+def torchscript_compiles():
+    """Whether this torch compiles OneTask (and so every compiled path): where it cannot, the plain code runs."""
+    return not isinstance(compiled(OneTask(MasterSlaveNet({"probe": 1}), "probe")), OneTask)
+
+
+def compiled_path():
+    """What the run prints: which path acting and the update take."""
+    return "acting: TorchScript" if torchscript_compiles() else "acting: eager (this torch cannot compile it)"
+
+
+def flatten_into(params):
+    """Make `params` views of one new contiguous vector, so syncs and updates are single tensor ops."""
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        p.data = flat[offset:offset + p.numel()].view_as(p)
+        offset += p.numel()
+    return flat
+
+
+def parameter_groups(net):
+    """The networks of section 3.4, each as one flat vector: 'perception' and one per task head."""
+    groups = {"perception": flatten_into(net.perception())}
+    for task, head in net.heads.items():
+        groups[task] = flatten_into(list(head.parameters()))
+    return groups
+
+
 def build_shared(tasks, seed):
     """The global shared network (theta^p, theta_1^d .. theta_k^d) and one RMSProp per network."""
     torch.manual_seed(seed)
     net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})
     shared = parameter_groups(net)
-    optimizers = {name: SharedRMSProp([flat]) for name, flat in shared.items()}
+    optimizers = {name: SharedRMSProp(flat) for name, flat in shared.items()}
     return shared, optimizers
-
-
-def save_checkpoint(run):
-    """Model, RMSProp statistics, counters and RNG states, written to a temporary file and renamed."""
-    with run.lock:
-        counters = dict(run.counters)
-    state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
-             "params": {k: v.clone() for k, v in run.shared.items()},
-             "rmsprop_g": {k: o.g[0].clone() for k, o in run.optimizers.items()},
-             "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
-    path = os.path.join(run.dir, "checkpoint.pt")
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def load_checkpoint(path):
-    """A checkpoint written by save_checkpoint, or a one-line error (exit 2) if it is not one."""
-    if not os.path.isfile(path):
-        fail(f"checkpoint not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        tasks = state["config"]["tasks"]
-        missing = {"perception", *tasks} - set(state["params"])
-        if missing:
-            raise ValueError(f"it lacks {sorted(missing)}")
-    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
-        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
-    restore_tasks(state["config"])
-    unknown = set(tasks) - set(TASKS)
-    if unknown:
-        fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor defined)")
-    return state
-
-
-def duration(seconds):
-    """Seconds as 1h02m, 3m05s or 42s."""
-    seconds = int(round(seconds))
-    if seconds >= 3600:
-        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
-    return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
-
-
-def status_line(run, started, history):
-    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward.
-
-    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest.
-    """
-    now = time.time()
-    with run.lock:
-        counters = dict(run.counters)
-    T = counters["T"]
-    rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
-    window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
-    left = max(run.total_steps - T, 0)
-    eta = duration(left / window_rate) if window_rate > 0 else "?"
-    parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
-             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
-    for task in run.config["tasks"]:
-        recent = run.recent[task]
-        mean = f"{np.mean(recent):.2f}" if recent else "-"
-        lr = anneal(run.config["lr_heads"][task], counters[task], run.thresholds[task])
-        faults = "".join(f" {name}={counts[task]}" for name, counts in
-                         (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
-        parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
-    return " | ".join(parts), (now, T)
 
 
 def local_network(tasks):
     """A copy theta^p', theta_i^d' for one rollout slot: a rollout syncs it at its start and uses it only until
     its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
-    net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})
-    return types.SimpleNamespace(net=net, flat=parameter_groups(net),
+    sizes = {t: TASKS[t]["n_actions"] for t in tasks}
+    net = CompiledNet(sizes) if torchscript_compiles() else MasterSlaveNet(sizes)
+    flat = parameter_groups(net)                     # before compiling: the compiled modules hold the views
+    if torchscript_compiles():
+        net.compile()
+    return types.SimpleNamespace(net=net, flat=flat,
                                  params={t: net.perception() + list(net.heads[t].parameters()) for t in tasks})
+
+
+class RolloutSlots:
+    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served.
+
+    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'.
+    """
+
+    def __init__(self, n):
+        self.free, self.mutex, self.waiting = list(range(n)), threading.Lock(), collections.deque()
+        self.held = {}                   # thread -> its slot
+
+    def __enter__(self):
+        with self.mutex:
+            if self.free:
+                slot = self.held[threading.get_ident()] = self.free.pop()
+                return slot
+            turn = [threading.Lock(), None]
+            turn[0].acquire()
+            self.waiting.append(turn)
+        turn[0].acquire()                # released by the thread that hands its slot over, in turn[1]
+        self.held[threading.get_ident()] = turn[1]
+        return turn[1]
+
+    def __exit__(self, *exc):
+        with self.mutex:
+            slot = self.held.pop(threading.get_ident(), None)
+            if slot is not None:         # None: the slot was forfeited while its thread stalled (forfeit)
+                self.hand_over(slot)
+
+    def hand_over(self, slot):
+        """Give `slot` to the first thread waiting, or free it (with the mutex held)."""
+        if self.waiting:
+            turn = self.waiting.popleft()
+            turn[1] = slot
+            turn[0].release()
+        else:
+            self.free.append(slot)
+
+    def forfeit(self, thread):
+        """Take back the slot `thread` holds (a thread left behind by watch_engines), never to be handed over by it
+        if it wakes; whether it held one."""
+        with self.mutex:
+            return self.held.pop(thread, None) is not None
+
+    def add(self, slot):
+        """One more slot, numbered `slot`: in place of a forfeited one."""
+        with self.mutex:
+            self.hand_over(slot)
+
+
+def batch_scheduling():
+    """Linux: mark this thread, and the engine it starts, as a batch job, preempted less on wake-ups."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):      # not Linux, or a sandbox that refuses it: only slower
+        pass
+
+
+def limit_malloc_arenas(n=MALLOC_ARENAS):
+    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
+    try:
+        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
+    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
+        pass
+
+
+def start_game(make_env, task, seed, stop):
+    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
+    for attempt in range(1, MAX_GAME_STARTS + 1):
+        try:
+            return make_env(task, seed + attempt - 1)
+        except ENGINE_ERRORS as error:
+            if attempt == MAX_GAME_STARTS or stop.is_set():
+                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
+            time.sleep(0.5)
+
+
+def close_quietly(env):
+    """Close a game whose engine may already be dead."""
+    try:
+        env.close()
+    except ENGINE_ERRORS:
+        pass
+
+
+def worker(run, thread_id, task, loop=None, replaced=False):
+    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's).
+
+    A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
+    progress is dropped); any other error is recorded and stops the whole run. replaced: started again by
+    watch_engines, with new seeds.
+    """
+    torch.set_num_threads(1)
+    batch_scheduling()
+    seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
+    if replaced:
+        seed += 7919 * run.restarts[task]
+    generator = torch.Generator().manual_seed(seed)
+    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
+        generator.set_state(run.rng_states[thread_id])
+    run.generators[thread_id] = generator
+    game = None
+    try:
+        game = run.games[thread_id] = start_game(run.make_env, task, seed, run.stop)
+        with run.lock:
+            run.ready += 1
+        while True:
+            try:
+                return (loop or actor_learner)(run, thread_id, task, game, generator)
+            except ENGINE_ERRORS as error:
+                with run.lock:                      # claim the restart, or see watch_engines' claim
+                    mine = run.games[thread_id] is game and not run.stop.is_set()
+                    if mine:
+                        run.games[thread_id] = None
+                        run.restarts[task] += 1
+                if not mine:                        # stopping (Ctrl-C reaches the engines too), or replaced
+                    return
+                close_quietly(game)
+                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+                      file=sys.stderr, flush=True)
+                game = run.games[thread_id] = start_game(run.make_env, task, seed + 7919 * run.restarts[task],
+                                                         run.stop)
+    except BaseException as error:                                    # noqa: BLE001 - reported by main
+        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
+        run.stop.set()
+    finally:
+        if game is not None:
+            close_quietly(game)
+
+
+def watch_engines(run, workers, loop, seen):
+    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine.
+
+    An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
+    good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
+    kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
+    holds, and another thread in its place unless the run is stopping. seen: thread -> (call, ticks in it).
+    """
+    stopping = run.stop.is_set()
+    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
+    for thread_id, game in list(run.games.items()):
+        waiting = game is not None and game.asked > game.answered and workers[thread_id].is_alive()
+        call = (game, game.asked) if waiting else None
+        last, ticks = seen.get(thread_id, (None, 0))
+        ticks = ticks + 1 if call is not None and call == last else 0
+        seen[thread_id] = (call, ticks)
+        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
+            continue
+        task = run.threads[thread_id]
+        with run.lock:
+            if run.games[thread_id] is not game:      # its worker claimed it first, after an engine error
+                continue
+            run.games[thread_id] = None               # so the old thread leaves if it ever wakes
+            if not stopping:
+                run.restarts[task] += 1
+        print(f"thread {thread_id} ({task}): its engine has not answered for {limit} s; killing it"
+              + ("" if stopping else " and starting the thread again"), file=sys.stderr, flush=True)
+        if run.slots.forfeit(workers[thread_id].ident):
+            run.local.append(local_network(run.config["tasks"]))
+            run.slots.add(len(run.local) - 1)
+        game.kill()
+        if stopping:
+            del workers[thread_id]                    # nothing to wait for
+        else:
+            workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
+
+
+def finite_gradient(run, thread_id, task, norm):
+    """Whether a rollout's gradient, of this norm, may be applied: a non-finite one never is, and is counted;
+    MAX_BAD_UPDATES in a row in a thread stop the run (a network that has diverged)."""
+    if math.isfinite(norm):
+        run.bad_in_a_row[thread_id] = 0
+        return True
+    run.bad_in_a_row[thread_id] += 1
+    with run.lock:
+        run.bad_updates[task] += 1
+    if run.bad_in_a_row[thread_id] >= MAX_BAD_UPDATES:
+        raise FloatingPointError(f"{run.bad_in_a_row[thread_id]} non-finite gradients in a row")
+    return False
 
 
 def new_run(config, make_env, resume_state=None, threads=None):
@@ -985,21 +986,23 @@ def new_run(config, make_env, resume_state=None, threads=None):
     if resume_state is not None:
         for name, flat in shared.items():
             flat.copy_(resume_state["params"][name])
-            optimizers[name].g[0].copy_(resume_state["rmsprop_g"][name])
+            optimizers[name].g.copy_(resume_state["rmsprop_g"][name])
         counters.update(resume_state["counters"])
         rng_states = resume_state.get("rng_states", {})
     threads = threads or config["thread_tasks"]
     n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads))
-    return types.SimpleNamespace(
+    run = types.SimpleNamespace(
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
+        schedules=config.get("schedules") or schedules(config),     # a run made before schedules were kept
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
         slots=RolloutSlots(n_slots), local=[local_network(tasks) for _ in range(n_slots)],
         rng_states=rng_states, generators={}, games={}, ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
         bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(), restarts=collections.Counter(),
-        log_episode=lambda *a: None,
-        started=time.time())
+        log_episode=lambda *a: None, started=time.time())
+    run.finite_gradient = functools.partial(finite_gradient, run)
+    return run
 
 
 def start_worker(run, thread_id, task, loop, replaced=False):
@@ -1029,10 +1032,43 @@ def run_workers(run, on_tick=None, loop=None):
             watch_engines(run, workers, loop, seen)
 
 
-def training_games(config):
-    """The run's games: DoomTask paying each task's medkit bonus of config (none for runs made before it)."""
-    bonus = config.get("medkit_bonus", {})
-    return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
+def duration(seconds):
+    """Seconds as 1h02m, 3m05s or 42s."""
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
+
+
+def status_line(run, started, history):
+    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward.
+
+    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest.
+    """
+    now = time.time()
+    with run.lock:
+        counters = dict(run.counters)
+    T = counters["T"]
+    rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
+    window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
+    left = max(run.total_steps - T, 0)
+    eta = duration(left / window_rate) if window_rate > 0 else "?"
+    parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
+             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
+    for task in run.config["tasks"]:
+        recent = run.recent[task]
+        mean = f"{np.mean(recent):.2f}" if recent else "-"
+        lr = anneal(counters[task], *run.schedules[task])
+        faults = "".join(f" {name}={counts[task]}" for name, counts in
+                         (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
+        parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
+    return " | ".join(parts), (now, T)
+
+
+def resident_mb():
+    """This process's resident memory now (Linux), for the status line."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
 def train(config, make_env=None, resume_state=None, quiet=False):
@@ -1102,6 +1138,49 @@ def train(config, make_env=None, resume_state=None, quiet=False):
     return dict(run.counters), run
 
 
+
+
+# ---------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------
+def save_checkpoint(run):
+    """Model, RMSProp statistics, counters and RNG states, written to a temporary file and renamed."""
+    with run.lock:
+        counters = dict(run.counters)
+    state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
+             "params": {k: v.clone() for k, v in run.shared.items()},
+             "rmsprop_g": {k: o.g.clone() for k, o in run.optimizers.items()},
+             "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
+    path = os.path.join(run.dir, "checkpoint.pt")
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path):
+    """A checkpoint written by save_checkpoint, or a one-line error (exit 2) if it is not one."""
+    if not os.path.isfile(path):
+        fail(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        tasks = state["config"]["tasks"]
+        missing = {"perception", *tasks} - set(state["params"])
+        if missing:
+            raise ValueError(f"it lacks {sorted(missing)}")
+    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
+        # torch's own message runs to several lines and advises weights_only=False, unsafe for a file of
+        # unknown origin: one line instead.
+        detail = ("not a file of tensors and plain data written by torch.save" if "Weights only load" in str(error)
+                  else (str(error).strip().splitlines() or [""])[0][:200])
+        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
+    restore_tasks(state["config"])
+    unknown = set(tasks) - set(TASKS)
+    if unknown:
+        fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor defined)")
+    return state
+
+
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
@@ -1125,8 +1204,8 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
     """
     config = state["config"]
     task = config["target"]
-    net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in config["tasks"]})
-    for name, flat in parameter_groups(net).items():
+    local = local_network(config["tasks"])            # compiled like a rollout slot's; only read, by every game
+    for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
     results, queue, errors = [None] * episodes, collections.deque(range(episodes)), []
     stop = threading.Event()
@@ -1149,7 +1228,7 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
                     while not done and not stop.is_set():
                         if record is not None and len(record) < RECORD_MAX_STEPS:
                             record.append((env.screen, episode + 1, length, total, env.measures()))
-                        action, state_hc = act(net, torch.from_numpy(frames), state_hc, task, generator)
+                        action, state_hc = local.net.act(torch.from_numpy(frames), state_hc, task, generator)
                         reward, done, frame = env.step(action)
                         total, length = total + reward, length + 1
                         if not done:
@@ -1259,6 +1338,8 @@ def write_recording(screens, path, task):
           f"{os.path.getsize(path) / 2 ** 20:.1f} MB)")
 
 
+
+
 # ---------------------------------------------------------------------------
 # Figures 4-6: learning curves from episodes.csv
 # ---------------------------------------------------------------------------
@@ -1349,12 +1430,14 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     print(f"plot: {out}")
 
 
+
+
 # ---------------------------------------------------------------------------
 # Throughput: --benchmark
 # ---------------------------------------------------------------------------
 def play(run, thread_id, task, game, generator, policy):
     """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True)."""
-    net = MasterSlaveNet({task: TASKS[task]["n_actions"]})
+    net = local_network([task]).net
     frames = np.zeros((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     frames[0], state = game.reset(), zero_state()
     while not run.stop.is_set():
@@ -1363,7 +1446,7 @@ def play(run, thread_id, task, game, generator, policy):
             while not done and n < T_MAX:
                 if policy:
                     with torch.no_grad():
-                        action, state = act(net, torch.from_numpy(frames), state, task, generator)
+                        action, state = net.act(torch.from_numpy(frames), state, task, generator)
                 else:
                     action = int(torch.randint(TASKS[task]["n_actions"], (1,), generator=generator))
                 _, done, frame = game.step(action)
@@ -1461,10 +1544,6 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def resident_mb():
-    """This process's resident memory now (Linux), for the status line."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
 # ---------------------------------------------------------------------------
@@ -1616,10 +1695,10 @@ def parse_task_options(texts):
 
 def make_config(args):
     """Every setting of a run: the initial learning rates fixed, or with --lr-sample drawn from the seed (3.4)."""
-    target = args.target or "battle"
+    target = args.target or TARGET
     n_threads = args.threads or N_THREADS
     definitions = parse_task_options(args.task)
-    subtasks = parse_tasks(target, "c,cn,s" if args.subtasks is None else args.subtasks, n_threads)
+    subtasks = parse_tasks(target, ",".join(SUBTASKS) if args.subtasks is None else args.subtasks, n_threads)
     seed = 1 if args.seed is None else args.seed
     steps = args.steps or DEFAULT_STEPS
     tasks = [target] + subtasks
@@ -1629,7 +1708,7 @@ def make_config(args):
     threads = assign_threads(target, subtasks, n_threads)
     run_dir = args.run_dir or os.path.join(
         "runs", f"{target}+{'+'.join(subtasks) or 'none'}-{time.strftime('%Y%m%d-%H%M%S')}")
-    return dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
+    config = dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
                 thresholds=thresholds(target, threads, steps), thread_tasks=threads,
                 lr_perception=lr_p, lr_heads=lr_heads, lr_sample=args.lr_sample, run_dir=run_dir, resumes=0,
                 medkit_bonus={t: 0 if args.map_rewards else TASKS[t].get("medkit_bonus", 0) for t in tasks},
@@ -1637,6 +1716,17 @@ def make_config(args):
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
                 reward_scale={t: TASKS[t]["reward_scale"] for t in tasks},
                 task_defs={t: d for t, d in definitions.items() if t in tasks})
+    return dict(config, schedules=schedules(config))
+
+
+def continued(reached, counters, ends):
+    """The rate schedules of a run resumed with a new --steps: each rate goes on from the value it has reached,
+    annealed from there to the final rate at its new end (not started again from its initial rate)."""
+    schedule = {}
+    for name, (_, _, end) in ends.items():
+        counter = counters["T" if name == "perception" else name]
+        schedule[name] = (anneal(counter, *reached[name]), counter, max(end, counter + 1))
+    return schedule
 
 
 def resume_config(args):
@@ -1652,8 +1742,10 @@ def resume_config(args):
         if getattr(args, option) not in (None, False):
             fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
     if args.steps is not None:                               # --steps may extend a finished run
+        reached = config.get("schedules") or schedules(config)
         config["steps"] = args.steps
         config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
+        config["schedules"] = continued(reached, state["counters"], schedules(config))
     csv_path = os.path.join(args.resume, "episodes.csv")
     if os.path.isfile(csv_path):
         with open(csv_path, newline="") as f:
@@ -1729,3 +1821,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     sys.exit(main())
+
