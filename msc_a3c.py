@@ -142,11 +142,8 @@ class MasterSlaveNet(nn.Module):
         return out[:, :-1], out[:, -1], state
 
     def act(self, frames, state, task, generator):
-        """a_t ~ pi(. | s_t) for one stack of frames (1, 4, H, W): only the playing task's head acts (3.3).
-
-        The same network as forward, through the LSTM's cell: nn.LSTM on a sequence of one takes four times as
-        long on CPU (a test shows the two give the same outputs).
-        """
+        """a_t ~ pi(. | s_t) for one stack of frames (1, 4, H, W): only the playing task's head acts (3.3). The same
+        network as forward, through the LSTM's cell: nn.LSTM on one step is 4x slower here (a test shows they agree)."""
         lstm = self.lstm
         h, c = torch.lstm_cell(self.cnn(standardise(frames)), state,
                                lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
@@ -216,11 +213,8 @@ def schedules(config):
 # Algorithm 1: Master-Slave Curriculum Learning (one actor-learner thread)
 # ---------------------------------------------------------------------------
 def actor_learner(run, thread_id, task, game, generator):
-    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i.
-
-    run holds the globals (Part II builds it): theta^p and theta_i^d (shared, flat vectors), their SharedRMSProp
-    (optimizers), the counters T and T_i, thresholds and rate schedules, and copies theta' of the network.
-    """
+    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i. `run`
+    holds the globals: theta^p, theta_i^d, their RMSProp, T and T_i, thresholds, rates, and copies theta'."""
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
@@ -432,10 +426,10 @@ TASKS = {name: task_from_cfg(spec, os.path.join(SCENARIOS, spec["cfg"])) for nam
 
 
 def define_task(name, cfg, scale=1.0, digests=None, pickups=None):
-    """--task NAME=PATH.cfg[:SCALE][:pickups=REWARD]: add the cfg's task to TASKS under `name`, measured by
-    health, kills and items (ViZDoom's counters, 0 on a map without monsters or counted items; with pickups,
-    items are the rises of health or bullets, each paying REWARD raw). digests: the cfg's and map's sha256
-    that a run recorded, which they must still have. Returns what config.json keeps (task_defs)."""
+    """--task NAME=PATH.cfg[:SCALE][:pickups=REWARD]: add the cfg's task to TASKS, measured by health, kills and
+    items; digests: the sha256 of cfg and map that a run recorded, which they must still have -> its task_defs."""
+    # Items: ViZDoom's counter (0 on a map without counted items), or with pickups the rises of health or
+    # bullets, each paying REWARD raw.
     info = read_cfg(cfg)
     if info["wad"] is None or not os.path.isfile(info["wad"]):
         raise ValueError(f"{cfg} names no map that exists (doom_scenario_path: {info['wad']})")
@@ -492,13 +486,9 @@ def make_engine_folder():
 
 
 class DoomTask:
-    """One ViZDoom game playing one task; an agent step repeats the action for m tics.
-
-    medkit_bonus: raw reward added whenever health rises (a medkit picked); the map's own reward when 0.
-    asked > answered from the start of a step or reset until it returns (for good if it raised): what
-    watch_engines reads.
-    """
-    asked = answered = 0
+    """One ViZDoom game playing one task; an agent step repeats the action for m tics. medkit_bonus: raw reward
+    added whenever health rises (a medkit picked); the map's own reward when 0."""
+    asked = answered = 0    # asked > answered while a step or reset waits on the engine (for good if it raised)
 
     def __init__(self, task, seed, medkit_bonus=0):
         self.spec = TASKS[task]
@@ -577,8 +567,6 @@ def training_games(config):
     return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
 
 
-
-
 # ---------------------------------------------------------------------------
 # Engine processes: found, watched and never left behind
 # ---------------------------------------------------------------------------
@@ -645,11 +633,9 @@ def kill_engine(pid, started):
 
 def engine_cleaner(pipe):
     """Wait until the pipe from the trainer closes, however it died, then SIGKILL the engines it registered that
-    still run (the same pid, start time and name) and remove their shared-memory files.
-
-    In a session of its own and deaf to Ctrl-C and SIGTERM, so that what stops the trainer's group leaves it to
-    clean up after it; on an ordinary exit the engines are closed already and there is nothing to do.
-    """
+    still run (the same pid, start time and name) and remove their shared-memory files."""
+    # A session of its own, deaf to Ctrl-C and SIGTERM: what stops the trainer's group leaves it to clean up.
+    # On an ordinary exit the engines are closed already and there is nothing to do.
     os.setsid()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
@@ -701,15 +687,12 @@ def quit_at_once(signum, _frame):
     os._exit(128 + signum)
 
 
-
-
 # ---------------------------------------------------------------------------
 # The run: the network compiled, shared weights, rollout slots, worker threads
 # ---------------------------------------------------------------------------
 class OneTask(nn.Module):
-    """MasterSlaveNet's forward and act for one task, as TorchScript compiles them (the same lines, typed):
-    TorchScript cannot pick a head by a name known only at run time, so each task has a module of its own
-    over the same layers. Tests check both against the plain module, bit for bit."""
+    """MasterSlaveNet's forward and act for one task, the same lines typed for TorchScript (which cannot pick a
+    head by a name known only at run time) over the same layers; tests check them against the plain module."""
 
     def __init__(self, net, task):
         super().__init__()
@@ -799,9 +782,7 @@ def local_network(tasks):
 
 class RolloutSlots:
     """At most n actor-learners run a rollout at once; the others wait their turn, first come first served.
-
-    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'.
-    """
+    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'."""
 
     def __init__(self, n):
         self.free, self.mutex, self.waiting = list(range(n)), threading.Lock(), collections.deque()
@@ -882,12 +863,10 @@ def close_quietly(env):
 
 
 def worker(run, thread_id, task, loop=None, replaced=False):
-    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's).
-
-    A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
-    progress is dropped); any other error is recorded and stops the whole run. replaced: started again by
-    watch_engines, with new seeds.
-    """
+    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's);
+    replaced: started again by watch_engines, with new seeds."""
+    # A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
+    # progress is dropped); any other error is recorded and stops the whole run.
     torch.set_num_threads(1)
     batch_scheduling()
     seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
@@ -927,13 +906,12 @@ def worker(run, thread_id, task, loop=None, replaced=False):
 
 
 def watch_engines(run, workers, loop, seen):
-    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine.
-
-    An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
-    good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
-    kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
-    holds, and another thread in its place unless the run is stopping. seen: thread -> (call, ticks in it).
-    """
+    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
+    thread -> (call, ticks in it)."""
+    # An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
+    # good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
+    # kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
+    # holds, and another thread in its place unless the run is stopping.
     stopping = run.stop.is_set()
     limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
@@ -994,7 +972,7 @@ def new_run(config, make_env, resume_state=None, threads=None):
     run = types.SimpleNamespace(
         config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
         counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
-        schedules=config.get("schedules") or schedules(config),     # a run made before schedules were kept
+        schedules=config.get("schedules") or schedules(config),     # kept in config by a resume with --steps
         threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
         slots=RolloutSlots(n_slots), local=[local_network(tasks) for _ in range(n_slots)],
         rng_states=rng_states, generators={}, games={}, ready=0,
@@ -1041,10 +1019,8 @@ def duration(seconds):
 
 
 def status_line(run, started, history):
-    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward.
-
-    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest.
-    """
+    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward;
+    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest."""
     now = time.time()
     with run.lock:
         counters = dict(run.counters)
@@ -1138,8 +1114,6 @@ def train(config, make_env=None, resume_state=None, quiet=False):
     return dict(run.counters), run
 
 
-
-
 # ---------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------
@@ -1195,13 +1169,10 @@ def episode_seed(seed, episode):
 
 
 def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
-    """Play the checkpoint's target task for `episodes` episodes on `threads` games at once; return number, seed,
-    reward, length and measures of each, in episode order. Each episode has its own seed, so any number of threads
-    plays the same episodes.
-
-    record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
-    saw (one thread).
-    """
+    """The checkpoint's target task played for `episodes` episodes on `threads` games at once, each episode with
+    its own seed (any number of threads plays the same ones) -> number, seed, reward, length and measures of each."""
+    # record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
+    # saw (one thread).
     config = state["config"]
     task = config["target"]
     local = local_network(config["tasks"])            # compiled like a rollout slot's; only read, by every game
@@ -1279,11 +1250,8 @@ def evaluation_checkpoints(paths, out):
 
 
 def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1):
-    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items
-    (in `out`), and one row per episode played (in episodes_path(out)).
-
-    record: an animated WebP file that receives the episodes played (of its one checkpoint).
-    """
+    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items (in
+    `out`), one row per episode played (in episodes_path(out)); record: a WebP file of the episodes played."""
     task = states[0]["config"]["target"]
     measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
                                        if m in TASKS[task]["measures"]]
@@ -1338,8 +1306,6 @@ def write_recording(screens, path, task):
           f"{os.path.getsize(path) / 2 ** 20:.1f} MB)")
 
 
-
-
 # ---------------------------------------------------------------------------
 # Figures 4-6: learning curves from episodes.csv
 # ---------------------------------------------------------------------------
@@ -1379,10 +1345,8 @@ def episode_rows(run_dir):
 
 
 def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
-    """Each task's curve measure (moving average) against T_i: a panel per task of `tasks` (default all).
-
-    A line per kind of run (target and subtasks); several seeds: their mean with a band from lowest to highest.
-    """
+    """Each task's curve measure (moving average) against T_i, a panel per task of `tasks` (default all): a line
+    per kind of run (target and subtasks); several seeds: their mean with a band from lowest to highest."""
     groups = {}
     for run_dir in run_dirs:
         rows = episode_rows(run_dir)
@@ -1430,8 +1394,6 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     print(f"plot: {out}")
 
 
-
-
 # ---------------------------------------------------------------------------
 # Throughput: --benchmark
 # ---------------------------------------------------------------------------
@@ -1459,44 +1421,27 @@ def play(run, thread_id, task, game, generator, policy):
             frames[0], state = game.reset(), zero_state()
 
 
-class Timed:
-    """A proxy adding the time spent in obj's methods, or in entering `with obj`, to timers[thread][key]."""
+def timed(timers, key, fn):
+    """fn, adding the time spent in it to timers[thread][key]: --benchmark's shares of each thread's time."""
+    def call(*args, **kwargs):
+        started = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            timers[threading.get_ident()][key] += time.perf_counter() - started
+    return call
 
-    def __init__(self, obj, key, timers):
-        self.obj, self.key, self.timers = obj, key, timers
 
-    def _add(self, started):
-        self.timers[threading.get_ident()][self.key] += time.perf_counter() - started
-
-    def __getattr__(self, name):
-        method = getattr(self.obj, name)
-        if not callable(method):
-            return method
-
-        def timed(*args, **kwargs):
-            started = time.perf_counter()
-            try:
-                return method(*args, **kwargs)
-            finally:
-                self._add(started)
-        return timed
+class TimedSlots(RolloutSlots):
+    """RolloutSlots that add the time spent waiting for a slot to timers[thread]["wait"]."""
 
     def __enter__(self):
-        started = time.perf_counter()
-        entered = self.obj.__enter__()
-        self._add(started)
-        return entered
-
-    def __exit__(self, *exc):
-        return self.obj.__exit__(*exc)
+        return timed(self.timers, "wait", super().__enter__)()
 
 
 def benchmark(config, seconds, make_env=None):
-    """Agent steps/s of env alone, env + forward, training with 1 thread and with all; time shares.
-
-    The shares are measured from outside the loop: waiting for a rollout slot, in the game, in the two
-    RMSProp steps, and the rest (forward and backward passes).
-    """
+    """Agent steps/s of env alone, env + forward, training with 1 thread and with all, and the shares of each
+    thread's time waiting for a rollout slot, in the game, in the RMSProp steps and the rest (forward, backward)."""
     results, shares = {}, {}
     print(compiled_path(), flush=True)
     games = make_env or training_games(config)
@@ -1505,10 +1450,17 @@ def benchmark(config, seconds, make_env=None):
               ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
     for name, loop, threads in phases:
         timers = collections.defaultdict(lambda: collections.defaultdict(float))
-        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
-                      lambda task, seed: Timed(games(task, seed), "env", timers), threads=threads)
-        run.slots = Timed(run.slots, "wait", timers)
-        run.optimizers = {k: Timed(o, "update", timers) for k, o in run.optimizers.items()}
+
+        def timed_game(task, seed):
+            game = games(task, seed)
+            game.step, game.reset = timed(timers, "env", game.step), timed(timers, "env", game.reset)
+            return game
+
+        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}), timed_game, threads=threads)
+        run.slots = TimedSlots(len(run.local))
+        run.slots.timers = timers
+        for optimizer in run.optimizers.values():
+            optimizer.step = timed(timers, "update", optimizer.step)
         window = {}
 
         def on_tick():
@@ -1544,39 +1496,25 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-
-
 # ---------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------
-def positive_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+def number(kind, valid, words):
+    """An argparse type: text read by `kind` and accepted by `valid`, or the error 'expected WORDS, got TEXT'."""
+    def read(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not valid(value):
+            raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}")
+        return value
+    return read
 
 
-def non_negative_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
-def positive_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
+positive_int = number(int, lambda v: v > 0, "a positive integer")
+non_negative_int = number(int, lambda v: v >= 0, "an integer >= 0")
+positive_float = number(float, lambda v: v > 0 and math.isfinite(v), "a positive number")
 
 
 def parse_args(argv):
@@ -1708,7 +1646,7 @@ def make_config(args):
     threads = assign_threads(target, subtasks, n_threads)
     run_dir = args.run_dir or os.path.join(
         "runs", f"{target}+{'+'.join(subtasks) or 'none'}-{time.strftime('%Y%m%d-%H%M%S')}")
-    config = dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
+    return dict(target=target, subtasks=subtasks, tasks=tasks, threads=n_threads, seed=seed, steps=steps,
                 thresholds=thresholds(target, threads, steps), thread_tasks=threads,
                 lr_perception=lr_p, lr_heads=lr_heads, lr_sample=args.lr_sample, run_dir=run_dir, resumes=0,
                 medkit_bonus={t: 0 if args.map_rewards else TASKS[t].get("medkit_bonus", 0) for t in tasks},
@@ -1716,7 +1654,6 @@ def make_config(args):
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
                 reward_scale={t: TASKS[t]["reward_scale"] for t in tasks},
                 task_defs={t: d for t, d in definitions.items() if t in tasks})
-    return dict(config, schedules=schedules(config))
 
 
 def continued(reached, counters, ends):

@@ -99,12 +99,11 @@ def test_n_step_returns_bootstrapped_and_terminal():
     assert np.allclose(msc.n_step_returns([1.0, -1.0], 0.0, gamma=0.99), [0.01, -1.0])
 
 
-@pytest.mark.parametrize("loss_fn", ["A3C_LOSS", "a3c_loss"])        # compiled, and its eager twin
-def test_a3c_loss_gradient_matches_hand_computation(loss_fn):
+def test_a3c_loss_gradient_matches_hand_computation():
     # One step, two actions, logits (0, ln 3): pi = (1/4, 3/4); action 1; R = 2, V = 1.5.
     logits = torch.tensor([[0.0, math.log(3.0)]], requires_grad=True)
     value = torch.tensor([1.5], requires_grad=True)
-    loss = getattr(msc, loss_fn)(logits, value, torch.tensor([1]), torch.tensor([2.0]), beta=0.01)
+    loss = msc.a3c_loss(logits, value, torch.tensor([1]), torch.tensor([2.0]), beta=0.01)
     loss.backward()
     p = [0.25, 0.75]
     H = -(p[0] * math.log(p[0]) + p[1] * math.log(p[1]))
@@ -116,11 +115,10 @@ def test_a3c_loss_gradient_matches_hand_computation(loss_fn):
     assert value.grad.item() == pytest.approx(1.5 - 2.0)        # eq. (4): d 0.5 (R - V)^2 / dV = V - R
 
 
-@pytest.mark.parametrize("loss_fn", ["A3C_LOSS", "a3c_loss"])
-def test_a3c_loss_sums_over_the_rollout(loss_fn):
+def test_a3c_loss_sums_over_the_rollout():
     logits = torch.zeros(3, 2, requires_grad=True)
     values = torch.zeros(3, requires_grad=True)
-    getattr(msc, loss_fn)(logits, values, torch.tensor([0, 0, 1]), torch.tensor([1.0, 2.0, 3.0]), beta=0.0).backward()
+    msc.a3c_loss(logits, values, torch.tensor([0, 0, 1]), torch.tensor([1.0, 2.0, 3.0]), beta=0.0).backward()
     assert values.grad.tolist() == [-1.0, -2.0, -3.0]
     assert np.allclose(logits.grad.numpy(), [[-0.5, 0.5], [-1.0, 1.0], [1.5, -1.5]])
 
@@ -128,30 +126,29 @@ def test_a3c_loss_sums_over_the_rollout(loss_fn):
 # ---------------------------------------------------------------------------
 # 3.4: shared RMSProp (eq. 5-6), annealing, LogUniform, thread split
 # ---------------------------------------------------------------------------
-@pytest.mark.parametrize("compiled_step", [True, False])
-def test_shared_rmsprop_two_steps_by_hand(compiled_step, monkeypatch):
-    if not compiled_step:
-        monkeypatch.setattr(msc, "RMSPROP_STEP", msc.rmsprop_step)
+def test_shared_rmsprop_two_steps_by_hand():
     theta = torch.tensor([1.0])
-    opt = msc.SharedRMSProp([theta], alpha=0.99, eps=0.1)
-    opt.step([torch.tensor([2.0])], lr=0.01)
+    opt = msc.SharedRMSProp(theta, alpha=0.99, eps=0.1)
+    opt.step(torch.tensor([2.0]), lr=0.01)
     g1 = 0.01 * 4.0                                              # eq. (5) from g = 0
     t1 = 1.0 - 0.01 * 2.0 / math.sqrt(g1 + 0.1)                  # eq. (6), eps inside the root
-    assert opt.g[0].item() == pytest.approx(g1)
+    assert opt.g.item() == pytest.approx(g1)
     assert theta.item() == pytest.approx(t1)
-    opt.step([torch.tensor([-1.0])], lr=0.01)
+    opt.step(torch.tensor([-1.0]), lr=0.01)
     g2 = 0.99 * g1 + 0.01 * 1.0
-    assert opt.g[0].item() == pytest.approx(g2)
+    assert opt.g.item() == pytest.approx(g2)
     assert theta.item() == pytest.approx(t1 + 0.01 / math.sqrt(g2 + 0.1))
     assert theta.item() == pytest.approx(0.972402, abs=1e-6)
 
 
 def test_anneal_linear_to_final():
-    assert msc.anneal(1e-2, 0, 100) == pytest.approx(1e-2)
-    assert msc.anneal(1e-2, 50, 100) == pytest.approx(0.00505)
-    assert msc.anneal(1e-2, 100, 100) == pytest.approx(1e-4)
-    assert msc.anneal(1e-2, 250, 100) == pytest.approx(1e-4)
-    assert msc.anneal(3e-4, 30, 60, final=1e-4) == pytest.approx(2e-4)
+    assert msc.anneal(0, 1e-2, 0, 100) == pytest.approx(1e-2)
+    assert msc.anneal(50, 1e-2, 0, 100) == pytest.approx(0.00505)
+    assert msc.anneal(100, 1e-2, 0, 100) == pytest.approx(1e-4)
+    assert msc.anneal(250, 1e-2, 0, 100) == pytest.approx(1e-4)
+    assert msc.anneal(30, 3e-4, 0, 60, final=1e-4) == pytest.approx(2e-4)
+    # from 5e-4 at counter 100 to 1e-4 at 300: a quarter of the way at 150
+    assert msc.anneal(150, 5e-4, 100, 300) == pytest.approx(4e-4) and msc.anneal(50, 5e-4, 100, 300) == 5e-4
 
 
 def test_log_uniform_rates():
@@ -188,7 +185,7 @@ def test_preprocess_averages_each_3x4_block():
 def test_initial_weights_are_orthogonal_with_zero_biases():
     torch.manual_seed(3)
     net = msc.MasterSlaveNet({"c": 3, "s": 6})
-    for conv in net.convs:                           # 32 rows of 36 or 288 inputs: orthonormal rows, gain sqrt 2
+    for conv in convs_of(net):                       # 32 rows of 36 or 288 inputs: orthonormal rows, gain sqrt 2
         w = conv.weight.detach().flatten(1)
         assert torch.allclose(w @ w.T, 2 * torch.eye(32), atol=1e-4) and not conv.bias.any()
     for weight in (net.lstm.weight_ih_l0, net.lstm.weight_hh_l0):
@@ -207,12 +204,11 @@ def test_cnn_sees_each_frame_after_its_brightness_and_contrast_are_removed():
     frames = torch.randint(0, 100, (2, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH))
     brighter = frames * 2 + 40                       # each frame x -> 2x + 40, still within 0..255
     with torch.no_grad():
-        a, b = (msc.cnn_features(x.to(torch.uint8), net.conv_params) for x in (frames, brighter))
+        a, b = (net.cnn(msc.standardise(x.to(torch.uint8))) for x in (frames, brighter))
     assert torch.allclose(a, b, atol=1e-5) and a.std() > 0.05
     flat = torch.full((1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), 77, dtype=torch.uint8)
     with torch.no_grad():                            # a flat frame becomes all zeros: the network's biases only
-        assert torch.allclose(msc.cnn_features(flat, net.conv_params),
-                              msc.cnn_features(torch.zeros_like(flat), net.conv_params))
+        assert torch.allclose(net.cnn(msc.standardise(flat)), net.cnn(msc.standardise(torch.zeros_like(flat))))
 
 
 def test_assign_threads_and_thresholds():
@@ -274,97 +270,91 @@ def test_rollout_slots_never_exceed_their_number():
     assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2] and clashes == []
 
 
-@pytest.mark.parametrize("outputs", ["ROLLOUT_OUTPUTS", "rollout_outputs"])
-def test_rollout_recompute_equals_acting_steps(outputs):
+def convs_of(net):
+    return [m for m in net.cnn if isinstance(m, torch.nn.Conv2d)]
+
+
+def test_acting_through_the_lstm_cell_equals_the_rollout_through_nn_lstm():
     torch.manual_seed(0)
     net = msc.MasterSlaveNet({"s": 6})
     frames = torch.randint(0, 256, (7, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
     state = (torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE))
     steps, hc = [], state
     with torch.no_grad():
-        for t in range(7):                           # one step at a time, through the nn.LSTM module
-            hc = net.lstm(msc.cnn_features(frames[t:t + 1], net.conv_params), hc)[1]
-            steps.append(F.linear(hc[0], net.heads["s"].weight, net.heads["s"].bias))
-        logits, values = getattr(msc, outputs)(frames, *state, net.conv_params, net.lstm_params,
-                                               net.head_params["s"])
+        for t in range(7):                           # one acting step at a time: act's LSTM cell
+            hc = net.act(frames[t:t + 1], hc, "s", torch.Generator())[1]
+            steps.append(net.heads["s"](hc[0]))
+        logits, values, (h, c) = net(frames, state, "s")
     steps = torch.cat(steps)
-    assert logits.shape == (7, 6) and values.shape == (7,)
+    assert logits.shape == (7, 6) and values.shape == (7,) and h.shape == c.shape == (1, msc.LSTM_SIZE)
     assert torch.allclose(steps[:, :-1], logits, atol=1e-5) and torch.allclose(steps[:, -1], values, atol=1e-5)
+    assert torch.allclose(hc[0], h, atol=1e-5) and torch.allclose(hc[1], c, atol=1e-5)
 
 
-def policy_inputs(net, task):
-    frames = torch.randint(0, 256, (1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
-    h, c = torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE)
-    return frames, h, c, net.conv_params, net.lstm_params, net.head_params[task]
+def same_weights(local, sizes):
+    """A plain MasterSlaveNet holding the weights of a rollout slot's copy."""
+    plain = msc.MasterSlaveNet(sizes)
+    for name, flat in msc.parameter_groups(plain).items():
+        flat.copy_(local.flat[name])
+    return plain
 
 
-def test_compiled_steps_are_torchscript_here_and_equal_their_eager_twins():
-    assert isinstance(msc.POLICY_STEP, torch.jit.ScriptFunction)      # this torch has TorchScript
-    assert isinstance(msc.POOL_SCREEN, torch.jit.ScriptFunction)
+def test_compiled_net_is_torchscript_here_and_equals_the_plain_module_bit_for_bit():
+    assert msc.torchscript_compiles() and msc.compiled_path() == "acting: TorchScript"
     torch.manual_seed(0)
-    net = msc.MasterSlaveNet({"s": 6})
-    with torch.no_grad():
-        for trial in range(20):
-            inputs = policy_inputs(net, "s")
-            a1, h1, c1 = msc.POLICY_STEP(*inputs, torch.Generator().manual_seed(trial))
-            a2, h2, c2 = msc.policy_step(*inputs, torch.Generator().manual_seed(trial))
-            assert a1 == a2 and torch.allclose(h1, h2, atol=1e-6) and torch.allclose(c1, c2, atol=1e-6)
-            # and the same state as the nn.LSTM module gives
-            h3, c3 = net.lstm(msc.cnn_features(inputs[0], net.conv_params), (inputs[1], inputs[2]))[1]
-            assert torch.allclose(h1, h3, atol=1e-5) and torch.allclose(c1, c3, atol=1e-5)
+    local = msc.local_network(["c", "s"])                        # a rollout slot's copy, as training makes it
+    plain = same_weights(local, {"c": 3, "s": 6})
+    assert isinstance(local.net, msc.CompiledNet) and type(plain) is msc.MasterSlaveNet
+    frames = torch.randint(0, 256, (21, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
+    state = (torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE))
+    for task in ("c", "s"):
+        for _ in range(3):                           # TorchScript profiles its first calls, then optimises
+            outputs = []
+            for net in (local.net, plain):           # the rollout's outputs, state and gradient
+                logits, values, (h, c) = net(frames, state, task)
+                params = net.perception() + list(net.heads[task].parameters())
+                grads = torch.autograd.grad(logits.pow(2).sum() + values.pow(2).sum(), params)
+                outputs.append([logits, values, h, c, *grads])
+            assert all(torch.equal(x, y) for x, y in zip(*outputs)) and len(outputs[0]) == 4 + 14
+        with torch.no_grad():
+            for trial in range(20):                  # acting: the same action and state
+                a1, (h1, c1) = local.net.act(frames[trial:trial + 1], state, task, torch.Generator().manual_seed(trial))
+                a2, (h2, c2) = plain.act(frames[trial:trial + 1], state, task, torch.Generator().manual_seed(trial))
+                assert a1 == a2 and torch.equal(h1, h2) and torch.equal(c1, c2)
+    assert isinstance(msc.POOL_SCREEN, torch.jit.ScriptFunction)
     screen = torch.randint(0, 256, (msc.SCREEN_H, msc.SCREEN_W), dtype=torch.uint8)
     assert torch.equal(msc.POOL_SCREEN(screen), msc.pool_screen(screen))
 
 
-def test_compiled_update_is_torchscript_here_and_gives_the_eager_gradient_and_step():
-    for name in ("ROLLOUT_OUTPUTS", "A3C_LOSS", "FLAT_GRADIENT", "RMSPROP_STEP"):
-        assert isinstance(getattr(msc, name), torch.jit.ScriptFunction), name
-    torch.manual_seed(1)
-    net = msc.MasterSlaveNet({"s": 6})
-    params = net.perception() + list(net.heads["s"].parameters())
-    frames = torch.randint(0, 256, (6, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
-    h, c = torch.randn(1, msc.LSTM_SIZE), torch.randn(1, msc.LSTM_SIZE)
-    actions, returns = torch.tensor([0, 5, 2, 2, 1]), torch.tensor([1.0, -0.5, 0.0, 2.0, 0.3])
-    flats, norms = [], []
-    for outputs, loss_fn, flat_fn in ((msc.ROLLOUT_OUTPUTS, msc.A3C_LOSS, msc.FLAT_GRADIENT),
-                                      (msc.rollout_outputs, msc.a3c_loss, msc.flat_gradient)):
-        for _ in range(3):                           # TorchScript profiles its first calls, then optimises
-            logits, values = outputs(frames, h, c, net.conv_params, net.lstm_params, net.head_params["s"])
-            grads = torch.autograd.grad(loss_fn(logits[:5], values[:5], actions, returns), params)
-            flat, norm = flat_fn(list(grads))
-            flats.append(flat)
-            norms.append(norm)
-    assert all(torch.equal(flats[0], f) for f in flats) and len(set(norms)) == 1   # to the last bit
-    assert norms[0] == pytest.approx(float(torch.cat([g.reshape(-1) for g in grads]).norm()))
-    assert flats[0].numel() == sum(p.numel() for p in params) and norms[0] > 0
-    thetas = [torch.ones(3), torch.ones(3)]
-    gs = [torch.full((3,), 0.5), torch.full((3,), 0.5)]
-    d = torch.tensor([1.0, -2.0, 0.0])
-    msc.RMSPROP_STEP(thetas[0], gs[0], d, 0.1, 0.9, 0.01)
-    msc.rmsprop_step(thetas[1], gs[1], d, 0.1, 0.9, 0.01)
-    assert torch.equal(thetas[0], thetas[1]) and torch.equal(gs[0], gs[1])
-    assert gs[0].tolist() == pytest.approx([0.55, 0.85, 0.45])             # 0.9 * 0.5 + 0.1 * d^2
-
-
-@pytest.mark.parametrize("step", ["POLICY_STEP", "policy_step"])
-def test_policy_step_samples_actions_with_the_policys_probabilities(step):
-    net = msc.MasterSlaveNet({"s": 6})
+@pytest.mark.parametrize("compiled", [True, False])
+def test_act_samples_actions_with_the_policys_probabilities(compiled):
+    local = msc.local_network(["s"])
     probs = torch.tensor([0.05, 0.1, 0.15, 0.2, 0.0, 0.5])
     with torch.no_grad():
-        net.heads["s"].weight.zero_()
-        net.heads["s"].bias[:-1] = torch.log(probs.clamp(min=1e-30))   # logits whose softmax is probs
-        inputs = policy_inputs(net, "s")
+        local.flat["s"].zero_()                      # the head: weights 0, the policy's biases logits of probs
+        local.flat["s"][-7:-1] = torch.log(probs.clamp(min=1e-30))
+        net = local.net if compiled else same_weights(local, {"s": 6})
+        frames = torch.randint(0, 256, (1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
         generator = torch.Generator().manual_seed(5)
-        counts = np.bincount([getattr(msc, step)(*inputs, generator)[0] for _ in range(6000)], minlength=6)
+        counts = np.bincount([net.act(frames, msc.zero_state(), "s", generator)[0] for _ in range(6000)], minlength=6)
     # binomial standard error at p = 0.5 and 6000 draws is 0.0065; 4 of them
     assert counts[4] == 0 and np.abs(counts / 6000 - probs.numpy()).max() < 0.026, counts
 
 
-def test_compiled_falls_back_to_the_eager_function(monkeypatch):
+def test_without_torchscript_the_plain_module_trains(tmp_path, monkeypatch):
     def no_torchscript(fn):
         raise RuntimeError("no TorchScript in this build")
     monkeypatch.setattr(torch.jit, "script", no_torchscript)
-    assert msc.compiled(msc.policy_step) is msc.policy_step
+    msc.torchscript_compiles.cache_clear()
+    try:
+        assert msc.compiled(msc.pool_screen) is msc.pool_screen
+        assert msc.compiled_path().startswith("acting: eager")
+        config = tiny_config(tmp_path, "--steps", "500")
+        counters, run = msc.train(config, make_env=CueEnv, quiet=True)
+        assert all(type(local.net) is msc.MasterSlaveNet for local in run.local) and counters["s"] > 500
+    finally:
+        monkeypatch.undo()
+        msc.torchscript_compiles.cache_clear()
 
 
 def test_flat_groups_are_the_parameters():
@@ -439,9 +429,9 @@ def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
     run.counters.update(T=1500, c=1200, s=300)
     torch.manual_seed(7)
     for opt in run.optimizers.values():                    # RMSProp's g as a long run leaves it, not zero
-        opt.g[0].uniform_(0.0, 0.05)
+        opt.g.uniform_(0.0, 0.05)
     before = shared_pieces(run)
-    g_before = {k: o.g[0].clone() for k, o in run.optimizers.items()}
+    g_before = {k: o.g.clone() for k, o in run.optimizers.items()}
     for local in run.local:                                # theta' is stale: the rollout must synchronise it
         for param in local.net.parameters():
             param.data.normal_()
@@ -490,19 +480,19 @@ def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
     old = [x for wb in before["convs"] for x in wb] + [before[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
     new = [x for wb in after["convs"] for x in wb] + [after[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
     g_p = split_like(g_before["perception"], old)
-    g_p_new = split_like(run.optimizers["perception"].g[0], old)
+    g_p_new = split_like(run.optimizers["perception"].g, old)
     for theta, theta_new, g, g_new, d in zip(old, new, g_p, g_p_new, grads[:len(old)]):
         expected, expected_g = rmsprop(theta, g, d, eta_p)
         assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
     g_s = split_like(g_before["s"], before["heads"]["s"])
-    g_s_new = split_like(run.optimizers["s"].g[0], before["heads"]["s"])
+    g_s_new = split_like(run.optimizers["s"].g, before["heads"]["s"])
     for theta, theta_new, g, g_new, d in zip(before["heads"]["s"], after["heads"]["s"], g_s, g_s_new, grads[len(old):]):
         expected, expected_g = rmsprop(theta, g, d, eta_s)
         assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
         assert not torch.equal(theta_new, theta)           # the update landed in the shared theta
     for theta, theta_new in zip(before["heads"]["c"], after["heads"]["c"]):   # the other head: untouched
         assert torch.equal(theta, theta_new)
-    assert torch.equal(run.optimizers["c"].g[0], g_before["c"])
+    assert torch.equal(run.optimizers["c"].g, g_before["c"])
     assert run.counters == {"T": 1500 + n, "c": 1200, "s": 300 + n}        # T and T_s advanced by n, T_c not
 
 
@@ -518,7 +508,7 @@ def shared_pieces(run):
         flat.copy_(run.shared[name])
     lstm = {k: getattr(net.lstm, name).detach().clone() for k, name in
             (("w_ih", "weight_ih_l0"), ("w_hh", "weight_hh_l0"), ("b_ih", "bias_ih_l0"), ("b_hh", "bias_hh_l0"))}
-    return {"convs": [(c.weight.detach().clone(), c.bias.detach().clone()) for c in net.convs], **lstm,
+    return {"convs": [(c.weight.detach().clone(), c.bias.detach().clone()) for c in convs_of(net)], **lstm,
             "heads": {t: (h.weight.detach().clone(), h.bias.detach().clone()) for t, h in net.heads.items()}}
 
 
@@ -655,8 +645,8 @@ def test_resume_refuses_other_tasks(tmp_path, capsys):
 def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
     config = tiny_config(tmp_path, "--steps", "100000")
     start = msc.build_shared(config["tasks"], config["seed"])[0]
-    real_loss = msc.A3C_LOSS
-    monkeypatch.setattr(msc, "A3C_LOSS", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
+    real_loss = msc.a3c_loss
+    monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
         msc.train(config, make_env=CueEnv, quiet=True)
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
@@ -731,7 +721,8 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
     assert stalled.thread.is_alive() == (case != "wakes when killed")   # one that never wakes is left
     woken.set()
     stalled.thread.join(5)
-    assert not stalled.thread.is_alive() and sorted(run.slots.free) == [0, 1]   # it left, giving its slot back
+    # it left without handing back the slot it forfeited: one slot, the new one, as the run started with one
+    assert not stalled.thread.is_alive() and run.slots.free == [1] and not run.slots.waiting
 
 
 def test_resume_continues_model_counters_and_log(tmp_path):
@@ -746,7 +737,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     run = msc.new_run(resumed, CueEnv, state)
     for name in run.shared:                                       # model and RMSProp statistics restored
         assert torch.equal(run.shared[name], saved["params"][name])
-        assert torch.equal(run.optimizers[name].g[0], saved["rmsprop_g"][name])
+        assert torch.equal(run.optimizers[name].g, saved["rmsprop_g"][name])
     assert run.counters == saved["counters"] == first
     second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state, quiet=True)
     assert second["c"] > 800 and second["s"] > 800 and second["T"] > first["T"]
@@ -757,9 +748,24 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     times = [float(l.split(",")[0]) for l in lines[1:]]
     assert min(times[rows_before - 1:]) >= max(times[:rows_before - 1])   # wall time goes on across the resume
     assert msc.load_checkpoint(path)["elapsed"] >= saved["elapsed"]
-    # the schedule is a function of the counters: the resumed rate equals the uninterrupted one
-    assert msc.anneal(resumed["lr_heads"]["c"], first["c"], resumed["thresholds"]["c"]) == pytest.approx(
-        5e-3 + (1e-4 - 5e-3) * first["c"] / 800)
+    # --steps 800 goes on from the rates reached (1e-4: every threshold passed), not from 5e-3 again
+    for name, counter, end in (("perception", first["T"], 1600), ("c", first["c"], 800), ("s", first["s"], 800)):
+        rate, start, new_end = resumed["schedules"][name]
+        assert rate == pytest.approx(1e-4) and (start, new_end) == (counter, end)
+        assert msc.anneal(counter + 10, *resumed["schedules"][name]) == pytest.approx(1e-4)
+
+
+def test_resume_with_more_steps_anneals_on_from_the_rate_reached():
+    reached = {"perception": (1e-3, 0, 2000), "c": (1e-2, 0, 1000)}
+    ends = {"perception": (1e-3, 0, 4000), "c": (1e-2, 0, 2000)}       # --steps doubled
+    schedule = msc.continued(reached, {"T": 500, "c": 250}, ends)
+    # a quarter of the way: 1e-3 - 0.25 * 9e-4 = 7.75e-4 at T = 500; 1e-2 - 0.25 * 9.9e-3 = 7.525e-3 at T_c = 250
+    assert schedule["perception"] == pytest.approx((7.75e-4, 500, 4000))
+    assert schedule["c"] == pytest.approx((7.525e-3, 250, 2000))
+    assert msc.anneal(2250, *schedule["perception"]) == pytest.approx(4.375e-4)   # halfway from 500 to 4000
+    assert msc.anneal(2000, *schedule["c"]) == pytest.approx(1e-4)
+    # a finished run extended: it stays at the final rate (the old rule jumped back to about 5.5e-4 here)
+    assert msc.continued(reached, {"T": 2000, "c": 1000}, ends)["perception"] == pytest.approx((1e-4, 2000, 4000))
 
 
 # ---------------------------------------------------------------------------
