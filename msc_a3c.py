@@ -307,7 +307,6 @@ import vizdoom
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIOS = os.path.join(HERE, "scenarios")
 MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1; DoomTask.step)
-SCREEN_H, SCREEN_W = 120, 160  # ViZDoom's smallest screen, in grey
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
 STEPS_PER_CORE = 600           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
@@ -1138,16 +1137,17 @@ def load_checkpoint(path):
         fail(f"checkpoint not found: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - torch's own message runs to several lines and advises
+        # weights_only=False, unsafe for a file of unknown origin: one line instead
+        fail(f"not a readable msc_a3c checkpoint: {path} (not tensors and plain data saved by torch; "
+             f"{type(error).__name__})")
+    try:
         tasks = state["config"]["tasks"]
         missing = {"perception", *tasks} - set(state["params"])
         if missing:
             raise ValueError(f"it lacks {sorted(missing)}")
-    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
-        # torch's own message runs to several lines and advises weights_only=False, unsafe for a file of
-        # unknown origin: one line instead.
-        detail = ("not a file of tensors and plain data written by torch.save" if "Weights only load" in str(error)
-                  else (str(error).strip().splitlines() or [""])[0][:200])
-        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
+    except Exception as error:  # noqa: BLE001 - any other content is the same user error
+        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
     restore_tasks(state["config"])
     unknown = set(tasks) - set(TASKS)
     if unknown:
@@ -1718,6 +1718,11 @@ def main(argv=None):
     except OSError as error:
         fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
              f"there ({error.strerror}); run from a writable folder")
+    if not (args.eval or args.benchmark or state):
+        try:
+            os.makedirs(config["run_dir"])
+        except OSError as error:
+            fail(f"run folder {config['run_dir']} cannot be made ({error.strerror}); choose another --run-dir")
     global ENGINE_CLEANER
     if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
@@ -1732,8 +1737,6 @@ def main(argv=None):
     if args.benchmark:
         benchmark(config, args.benchmark)
         return 0
-    if state is None:
-        os.makedirs(config["run_dir"])
     with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "

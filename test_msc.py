@@ -4,6 +4,7 @@ environment, real ViZDoom runs, and the faults a long run must survive.
     python -m pytest -q test_msc.py
 """
 import csv
+import glob
 import gzip
 import json
 import math
@@ -322,7 +323,7 @@ def test_compiled_net_is_torchscript_here_and_equals_the_plain_module_bit_for_bi
                 a2, (h2, c2) = plain.act(frames[trial:trial + 1], state, task, torch.Generator().manual_seed(trial))
                 assert a1 == a2 and torch.equal(h1, h2) and torch.equal(c1, c2)
     assert isinstance(msc.POOL_SCREEN, torch.jit.ScriptFunction)
-    screen = torch.randint(0, 256, (msc.SCREEN_H, msc.SCREEN_W), dtype=torch.uint8)
+    screen = torch.randint(0, 256, (120, 160), dtype=torch.uint8)         # ViZDoom's 160x120 grey screen
     assert torch.equal(msc.POOL_SCREEN(screen), msc.pool_screen(screen))
 
 
@@ -583,6 +584,8 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     (["--record", "x.webp"], "one checkpoint"),
     (["--eval", "a.pt", "b.pt", "--record", "x.webp"], "one checkpoint"),
     (["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
+    (["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"], "run folder /proc/x cannot be made"),
+    (["--target", "s", "--subtasks", "none", "--run-dir", "/dev/null/run"], "cannot be made (Not a directory)"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, words, capsys):
     with pytest.raises(SystemExit) as exit_:
@@ -629,6 +632,15 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
             msc.main(argv)
         assert exit_.value.code == 2 and "not a readable msc_a3c checkpoint" in capsys.readouterr().err
     assert open(path, "rb").read() == data[: len(data) // 2]     # left as it was
+    # a file that is no checkpoint: one line, without torch's advice to load it unsafely (weights_only=False)
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    torch.save({"weights": np.zeros(3)}, tmp_path / "numpy.pt")   # a pickle that needs more than tensors
+    for name in ("text.pt", "numpy.pt"):
+        with pytest.raises(SystemExit) as exit_:
+            msc.main(["--eval", str(tmp_path / name)])
+        err = capsys.readouterr().err.strip()
+        assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "weights_only" not in err, err
+        assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} (not tensors")
 
 
 def test_resume_refuses_other_tasks(tmp_path, capsys):
@@ -731,6 +743,9 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     path = os.path.join(config["run_dir"], "checkpoint.pt")
     saved = msc.load_checkpoint(path)
     rows_before = len(open(os.path.join(config["run_dir"], "episodes.csv")).readlines())
+    # the layout d83bcae and earlier commits wrote, which every checkpoint still has: flat vectors by network
+    assert set(saved) == {"config", "counters", "elapsed", "params", "rmsprop_g", "rng_states"}
+    assert set(saved["params"]) == set(saved["rmsprop_g"]) == {"perception", "c", "s"} and "schedules" not in saved["config"]
     args = msc.parse_args(["--resume", config["run_dir"], "--steps", "800"])
     resumed, state = msc.resume_config(args)
     assert resumed["resumes"] == 1 and resumed["lr_heads"] == config["lr_heads"]
@@ -767,6 +782,21 @@ def test_resume_with_more_steps_anneals_on_from_the_rate_reached():
     # a finished run extended: it stays at the final rate (the old rule jumped back to about 5.5e-4 here)
     assert msc.continued(reached, {"T": 2000, "c": 1000}, ends)["perception"] == pytest.approx((1e-4, 2000, 4000))
 
+
+
+def test_committed_agents_still_load_and_play_the_episodes_they_played_before():
+    agents = glob.glob(os.path.join(HERE, "results", "**", "agent.pt"), recursive=True)
+    assert len(agents) >= 5, agents
+    for path in agents:                              # written by commits from 79a8258 on
+        state = msc.load_checkpoint(path)
+        local = msc.local_network(state["config"]["tasks"])
+        for name, flat in local.flat.items():        # the same flat layout: perception, then each head
+            flat.copy_(state["params"][name])
+    state = msc.load_checkpoint(os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt"))
+    played = msc.evaluate(state, 2, seed=100, threads=2)
+    # what d83bcae played with this agent (--eval ... --episodes 2 --seed 100): episode by episode
+    assert [(r["length"], r["kills"], r["items"]) for r in played] == [(743, 5.0, 3.0), (873, 8.0, 0.0)]
+    assert [r["reward"] for r in played] == pytest.approx([4.42, 6.00])
 
 # ---------------------------------------------------------------------------
 # Evaluation and plots (issue: Table 1, Figures 4-6)
