@@ -3,6 +3,7 @@ environment, real ViZDoom runs, and the faults a long run must survive.
 
     python -m pytest -q test_msc.py
 """
+import collections
 import csv
 import glob
 import gzip
@@ -234,8 +235,10 @@ def test_rollout_slots_hold_back_the_rest_and_serve_in_arrival_order():
     for name in ("first", "second", "third"):
         threads.append(threading.Thread(target=rollout, args=(name,)))
         threads[-1].start()
-        while len(slots.waiting) < len(threads):                 # queued in this order
+        deadline = time.time() + 10
+        while len(slots.waiting) < len(threads) and time.time() < deadline:   # queued in this order
             time.sleep(0.001)
+        assert len(slots.waiting) == len(threads)
     time.sleep(0.05)
     assert order == []                                           # nobody runs while the slot is taken
     slots.__exit__(None, None, None)
@@ -669,17 +672,20 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
 
 def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
     config = tiny_config(tmp_path)
-    starts = []
+    starts = collections.Counter()
 
     def broken_engine(task, seed):
-        starts.append(task)
+        starts[threading.current_thread().name] += 1
         if task == "s":
             raise vizdoom.ViZDoomUnexpectedExitException("engine died at start")
         return CueEnv(task, seed)
 
     with pytest.raises(RuntimeError, match="the s game failed to start 5 times"):
         msc.train(config, make_env=broken_engine, quiet=True)
-    assert starts.count("s") == 2 * msc.MAX_GAME_STARTS            # two s threads, five tries each
+    # the s thread that gave up tried five times; the other s thread stopped trying when the run stopped
+    s_threads = sorted(n for name, n in starts.items() if name.endswith("-s"))
+    assert len(s_threads) == 2 and s_threads[-1] == msc.MAX_GAME_STARTS and s_threads[0] >= 1, starts
+    assert all(n == 1 for name, n in starts.items() if name.endswith("-c"))
     assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
 
 
@@ -882,7 +888,8 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     # From a fresh working folder: four engines starting at once there once raced to create ./_vizdoom/,
     # and the loser crashed the process (CI, ViZDoom 1.3.2).
     run_dir = tmp_path / "all"
-    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "700",
+    # 2,700 steps: a Battle episode ends by 2,625 (its time limit), so every task logs one
+    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "2700",
                  "--run-dir", str(run_dir), "--seed", "3", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "_vizdoom").is_dir() and "Failed to create" not in result.stderr
@@ -891,7 +898,7 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
     assert all(1e-4 <= lr <= 1e-2 for lr in [config["lr_perception"], *config["lr_heads"].values()])
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert all(state["counters"][t] > 700 for t in config["tasks"])
+    assert all(state["counters"][t] > 2700 for t in config["tasks"])
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
     assert {r["task"] for r in rows} == {"battle", "c", "cn", "s"}, [r["task"] for r in rows]
     for r in rows:
@@ -1001,7 +1008,8 @@ def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
     three = msc.evaluate(state, 5, seed=3, threads=3)
     assert one == three and [r["episode"] for r in one] == [1, 2, 3, 4, 5]
     assert len({(r["reward"], r["length"]) for r in one}) > 1        # the episodes differ from each other
-    assert msc.evaluate(state, 2, seed=4, threads=2) != one[:2]
+    other = msc.evaluate(state, 5, seed=4, threads=2)               # another seed plays other episodes
+    assert [(r["reward"], r["length"]) for r in other] != [(r["reward"], r["length"]) for r in one]
 
 
 def test_eval_records_the_episode_it_plays(tmp_path):
@@ -1110,20 +1118,26 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     time.sleep(1)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
+    guard = threading.Timer(60, proc.kill)                       # a trainer that never ends: fail, not hang
+    guard.start()
     if when == "while stopping":                                 # may also land after the stop ended
         time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)
     else:                                                        # the trainer is down to its exit
-        while not proc.stdout.readline().startswith("checkpoint:"):
-            pass
+        line = "-"
+        while line and not line.startswith("checkpoint:"):
+            line = proc.stdout.readline()
+        assert line.startswith("checkpoint:") and (run_dir / "checkpoint.pt").exists()
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
+    guard.cancel()
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     # 130, or killed by SIGINT itself if it lands while Python exits (its teardown restores the
     # default handlers); a shell reports both as 130
     assert proc.returncode in (130, -signal.SIGINT), err
     assert not surviving(engines), "an engine outlived the trainer"
-    if (run_dir / "checkpoint.pt").exists():                      # whatever is there is a whole checkpoint
-        torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    # a second Ctrl-C while stopping may come before the checkpoint is written; what is there is whole
+    if when == "after the checkpoint" or (run_dir / "checkpoint.pt").exists():
+        assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["T"] > 0
 
 
 @pytest.mark.parametrize("command, sig", [("eval", signal.SIGINT), ("benchmark", signal.SIGTERM)])
@@ -1197,7 +1211,7 @@ def shared_memory_of(engines):
 
 HARD_DEATH = {"SIGKILL": lambda proc: proc.send_signal(signal.SIGKILL),
               "segfault": lambda proc: proc.send_signal(signal.SIGSEGV),   # Python's default: die at once
-              "os._exit": None}                                              # the trainer calls it itself
+              "os._exit": lambda proc: proc.send_signal(signal.SIGUSR1)}      # the trainer calls os._exit
 
 
 @pytest.mark.parametrize("command, death", [("train", "SIGKILL"), ("train", "segfault"), ("train", "os._exit"),
@@ -1208,9 +1222,10 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
             "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
                      "--episodes", "1000", "--threads", "2", "--out", str(tmp_path / "table.csv")],
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
-    if death == "os._exit":                   # a crash of the trainer's own making, 8 s after its start
-        argv = [sys.executable, "-c", "import os, sys, threading; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
-                "threading.Timer(8, os._exit, (3,)).start(); sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
+    if death == "os._exit":                   # a crash of the trainer's own making, once its engines are up
+        argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
+                "signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); sys.argv = sys.argv[1:]; msc_a3c.main()",
+                HERE, *args]
     else:
         argv = [sys.executable, os.path.join(HERE, "msc_a3c.py"), *args]
     bystander = battle_game()                 # another program's engine: it must be left alone
@@ -1225,9 +1240,8 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
                 break
             time.sleep(0.2)
         assert len(engines) == wanted and all(os.path.exists(f) for f in files), (engines, files)
-        if HARD_DEATH[death]:
-            time.sleep(2)
-            HARD_DEATH[death](proc)
+        time.sleep(2)
+        HARD_DEATH[death](proc)
         proc.wait(30)
         died = time.time()
         assert proc.returncode == {"SIGKILL": -9, "segfault": -11, "os._exit": 3}[death]
