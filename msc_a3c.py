@@ -758,15 +758,6 @@ def parameter_groups(net):
     return groups
 
 
-def build_shared(tasks, seed):
-    """The global shared network (theta^p, theta_1^d .. theta_k^d) and one RMSProp per network."""
-    torch.manual_seed(seed)
-    net = MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})
-    shared = parameter_groups(net)
-    optimizers = {name: SharedRMSProp(flat) for name, flat in shared.items()}
-    return shared, optimizers
-
-
 def local_network(tasks):
     """A copy theta^p', theta_i^d' for one rollout slot: a rollout syncs it at its start and uses it only until
     its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
@@ -957,7 +948,9 @@ def finite_gradient(run, thread_id, task, norm):
 def new_run(config, make_env, resume_state=None, threads=None):
     """Everything the workers share: weights, RMSProp, counters, locks, logs (Algorithm 1's globals)."""
     tasks = config["tasks"]
-    shared, optimizers = build_shared(tasks, config["seed"])
+    torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
+    shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks}))
+    optimizers = {name: SharedRMSProp(flat) for name, flat in shared.items()}
     counters = {"T": 0, **{t: 0 for t in tasks}}
     rng_states = {}
     if resume_state is not None:
@@ -1163,11 +1156,6 @@ def eval_games(episodes, threads, record):
     return 1 if record is not None else max(1, min(threads, episodes))
 
 
-def episode_seed(seed, episode):
-    """The seed of evaluation episode `episode` (0, 1, ...): its game and its action sampling."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
-
-
 def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
     """The checkpoint's target task played for `episodes` episodes on `threads` games at once, each episode with
     its own seed (any number of threads plays the same ones) -> number, seed, reward, length and measures of each."""
@@ -1192,7 +1180,7 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
                         episode = queue.popleft()             # each episode to one thread
                     except IndexError:
                         break
-                    own_seed = episode_seed(seed, episode)
+                    own_seed = int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])  # game, sampling
                     frames[0] = env.reset(own_seed)
                     generator.manual_seed(own_seed)
                     state_hc, total, length, done = zero_state(), 0.0, 0, False
@@ -1486,14 +1474,11 @@ def benchmark(config, seconds, make_env=None):
               f"frames/s | per thread, share of wall time: " +
               " ".join(f"{k} {v:.0%}" for k, v in shares[name].items()), flush=True)
     scaling = results["train"] / (results["train1"] * CORES)
-    print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak_rss_mb():.0f} MB")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak:.0f} MB")
     print("benchmark: " + " ".join(f"{k}={results[k]:.0f}" for k in ("env", "act", "train1", "train"))
           + f" steps/s scaling={scaling:.2f}", flush=True)
     return results, scaling
-
-
-def peak_rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 # ---------------------------------------------------------------------------

@@ -659,7 +659,7 @@ def test_resume_refuses_other_tasks(tmp_path, capsys):
 # ---------------------------------------------------------------------------
 def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
     config = tiny_config(tmp_path, "--steps", "100000")
-    start = msc.build_shared(config["tasks"], config["seed"])[0]
+    start = msc.new_run(config, CueEnv).shared                    # the initial weights of the run
     real_loss = msc.a3c_loss
     monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
