@@ -44,8 +44,8 @@ DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not give
 
 FRAME_STACK = 4         # 3.3: the input is the last four frames
 HEIGHT = WIDTH = 40     # deviation: the paper gives no input size; 40x40 grey, pooled from the screen (README)
-CONV_CHANNELS = 32      # the paper gives no layer sizes: 32 channels of 3x3, stride 2, as in A3C's Atari nets
-LSTM_SIZE = 256
+CONV_CHANNELS = 32      # the paper gives no layer sizes: 3x3 kernels, stride 2, ELU (README, Network)
+LSTM_SIZE = 256         # likewise a choice
 GRAD_CLIP = 40.0        # deviation: a rollout's gradient is scaled to a global norm of at most 40 (README)
 
 # ---------------------------------------------------------------------------
@@ -117,7 +117,7 @@ class MasterSlaveNet(nn.Module):
     @torch.no_grad()
     def initialise(self):
         """Deviation: orthogonal weights, zero biases (the paper is silent; README): features keep their spread."""
-        for conv in self.cnn[::2][:4]:
+        for conv in (m for m in self.cnn if isinstance(m, nn.Conv2d)):
             nn.init.orthogonal_(conv.weight, gain=math.sqrt(2))
             conv.bias.zero_()
         for weight in (self.lstm.weight_ih_l0, self.lstm.weight_hh_l0):
@@ -221,15 +221,14 @@ def actor_learner(run, thread_id, task, game, generator):
     scale = run.config["reward_scale"][task]                 # c, cn and s: x0.01 (README, Deviations)
     frames[0], state = game.reset(), zero_state()            # a new episode's stack repeats its first frame
     episode_reward, episode_length = 0.0, 0
-    # Erratum: the paper's "while T_i <= Threshold_i"; T and T_i are shared by all threads of the task.
-    while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():
+    while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():   # while T_i <= Threshold_i
         # Deviation: theta' is one copy per rollout slot (cores + 2), not per thread; a rollout syncs it at its
         # start and uses it only until its update, so the two are the same (Part II, RolloutSlots).
         with run.slots as slot:
             local = run.local[slot]                                   # thread-specific theta^p', theta_i^d'
             local.flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p
             local.flat[task].copy_(run.shared[task])                  # and theta_i^d' = theta_i^d
-            start_state, done, n = state, False, 0                    # t_start = t
+            start_state, done, n = state, False, 0                    # t_start = t, s_t is frames[0]; n = t - t_start
             with torch.no_grad():                                     # acting needs no gradients
                 # Erratum: the paper's inner "while terminal s_t or t - t_start == t_max" is read as "until".
                 while not done and n < T_MAX and not run.stop.is_set():
@@ -258,7 +257,8 @@ def actor_learner(run, thread_id, task, game, generator):
             R = 0.0 if done else values[n].item()
             returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # for i in t-1 .. t_start: R <- r_i + gamma R
             loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
-            # Accumulate d theta^p and d theta_i^d wrt eq. (3)-(4): one vector, perception first, then the head.
+            # Accumulate d theta^p and d theta_i^d wrt eq. (3)-(4) over the rollout, from zero (Algorithm 1's "reset
+            # gradients"): one vector, perception first, then the head.
             d_theta = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, local.params[task])])
             norm = float(d_theta.norm())
             if run.finite_gradient(thread_id, task, norm):            # a non-finite one is never applied

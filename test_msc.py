@@ -274,6 +274,26 @@ def test_rollout_slots_never_exceed_their_number():
     assert peak[0] == 3 and inside[0] == 0 and sorted(slots.free) == [0, 1, 2] and clashes == []
 
 
+
+def test_a_forfeited_slot_is_replaced_and_never_handed_back():
+    slots, inside, leave = msc.RolloutSlots(1), threading.Event(), threading.Event()
+
+    def stalled_rollout():                           # holds slot 0 until told to leave, as a woken thread would
+        with slots:
+            inside.set()
+            leave.wait(10)
+
+    stalled = threading.Thread(target=stalled_rollout)
+    stalled.start()
+    assert inside.wait(10)
+    assert slots.forfeit(stalled.ident) and not slots.forfeit(stalled.ident)   # once, and only a held one
+    slots.add(1)                                     # watch_engines' new slot, with a new copy of theta'
+    with slots as slot:
+        assert slot == 1
+    leave.set()
+    stalled.join(10)
+    assert slots.free == [1] and slots.held == {}    # one slot, as at the start
+
 def convs_of(net):
     return [m for m in net.cnn if isinstance(m, torch.nn.Conv2d)]
 
