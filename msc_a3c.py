@@ -10,7 +10,8 @@ Part I, from here to the line "# Part II", is the paper: its settings, eq. (1)-(
 network, the shared RMSProp and learning rates of 3.4, and Algorithm 1, in the paper's order. An
 equation's number is at the line that computes it; an erratum or a deviation is said in one sentence
 at the line it concerns. Part II is the machinery that runs the method for real (games, threads,
-faults, checkpoints, evaluation, figures, benchmark, command line); Part I names nothing from it.
+faults, checkpoints, evaluation, figures, benchmark, command line); Part I names nothing defined there and
+gets what it needs (the run's shared state, a game) as arguments.
 
     python msc_a3c.py --target battle --subtasks c,cn,s      # train (Algorithm 1)
     python msc_a3c.py --eval RUN/checkpoint.pt --episodes 100 # evaluate (4.5)
@@ -38,8 +39,8 @@ T_MAX = 20              # agent steps per rollout
 FRAME_SKIP = 4          # m: game frames (tics) per agent step; an update every 80 frames
 LR_LOW, LR_HIGH = 1e-4, 1e-2   # 3.4: initial rates drawn from LogUniform(1e-4, 1e-2) with --lr-sample
 LR_PERCEPTION = 1e-3    # deviation: a fixed initial eta^p by default, the draw's geometric middle (README)
-LR_HEADS = 1e-2         # deviation: a fixed initial eta_i^d for every head, likewise measured (README)
-LR_FINAL = 1e-4         # 3.4: every rate is annealed linearly to 1e-4
+LR_HEADS = 1e-2         # deviation: a fixed initial eta_i^d for every head, the draw's top (both measured: README)
+LR_FINAL = 1e-4         # 3.4: every rate is annealed to 1e-4 (linearly: the paper does not say how)
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given (the paper gives none)
 
 FRAME_STACK = 4         # 3.3: the input is the last four frames
@@ -89,7 +90,8 @@ TARGET, SUBTASKS = "battle", ("c", "cn", "s")
 # 3.3 Architecture design (Figure 2)
 # ---------------------------------------------------------------------------
 def standardise(frames):
-    """uint8 frames (n, 4, H, W) as floats, each frame to zero mean and unit variance (a flat frame stays flat)."""
+    """uint8 frames (n, 4, H, W) as floats, each frame to zero mean and unit variance (its spread floored at one
+    grey level, so that a flat frame stays flat)."""
     x = frames.float().flatten(2)
     # Deviation: the paper does not say how frames are scaled; per frame, brightness and contrast drop out
     # (README). Written out: torch.std_mean took 43 us on one stack here, these lines 20 (the same values).
@@ -143,7 +145,7 @@ class MasterSlaveNet(nn.Module):
 
     def act(self, frames, state, task, generator):
         """a_t ~ pi(. | s_t) for one stack of frames (1, 4, H, W): only the playing task's head acts (3.3). The same
-        network as forward, through the LSTM's cell: nn.LSTM on one step is 4x slower here (a test shows they agree)."""
+        network as forward, through the LSTM's cell: nn.LSTM on one step is 4x slower (test_msc.py: they agree)."""
         lstm = self.lstm
         h, c = torch.lstm_cell(self.cnn(standardise(frames)), state,
                                lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
@@ -200,7 +202,7 @@ def thresholds(target, threads, master_steps):
     """Threshold_i of Algorithm 1 (the paper sets none): the master's is --steps; a slave's scales with its threads,
     so that every thread plays about as many steps."""
     n_master = threads.count(target)
-    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
+    return {task: max(1, master_steps * threads.count(task) // n_master) for task in dict.fromkeys(threads)}
 
 
 def schedules(config):
@@ -213,17 +215,22 @@ def schedules(config):
 # Algorithm 1: Master-Slave Curriculum Learning (one actor-learner thread)
 # ---------------------------------------------------------------------------
 def actor_learner(run, thread_id, task, game, generator):
-    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i. `run`
-    holds the globals: theta^p, theta_i^d, their RMSProp, T and T_i, thresholds, rates, and copies theta'."""
+    """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i."""
+    # run holds Algorithm 1's globals: shared[name], theta^p and each theta_i^d as one flat vector (whose views
+    # are the parameters), optimizers[name] (SharedRMSProp), counters (T, T_i) under lock, thresholds,
+    # schedules (anneal's arguments), config, and local[slot], the copies theta' (net, its flat vectors, and
+    # params[task], the tensors the gradient is taken of); stop, slots, finite_gradient and log_episode are
+    # the machinery's. game: reset() -> first frame; step(a) -> (r, terminal, next frame); measures().
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
-    scale = run.config["reward_scale"][task]                 # c, cn and s: x0.01 (README, Deviations)
+    scale = run.config["reward_scale"][task]                 # deviation: c, cn and s x0.01, Battle x1 (README)
     frames[0], state = game.reset(), zero_state()            # a new episode's stack repeats its first frame
     episode_reward, episode_length = 0.0, 0
     while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():   # while T_i <= Threshold_i
-        # Deviation: theta' is one copy per rollout slot (cores + 2), not per thread; a rollout syncs it at its
-        # start and uses it only until its update, so the two are the same (Part II, RolloutSlots).
+        # Deviation: at most cores + 2 threads run a rollout at once (Part II, RolloutSlots), so fewer updates
+        # land between a thread's sync and its own; theta' is one copy per slot, which serves as one per thread,
+        # since a rollout syncs it at its start and uses it only until its update.
         with run.slots as slot:
             local = run.local[slot]                                   # thread-specific theta^p', theta_i^d'
             local.flat["perception"].copy_(run.shared["perception"])  # synchronise theta^p' = theta^p

@@ -221,6 +221,8 @@ def test_assign_threads_and_thresholds():
     assert sorted(msc.assign_threads("cn", ["c"], 3)) == ["c", "cn", "cn"]
     assert [msc.assign_threads("battle", ["c", "cn", "s"], 4).count(t) for t in ("battle", "c", "cn", "s")] == [1, 1, 1, 1]
     assert msc.thresholds("battle", threads, 1000) == {"battle": 1000, "c": 375, "cn": 375, "s": 250}
+    # at least 1: a slave's Threshold of 0 would leave anneal nothing to anneal over
+    assert msc.thresholds("battle", threads, 2) == {"battle": 2, "c": 1, "cn": 1, "s": 1}
 
 
 def test_rollout_slots_hold_back_the_rest_and_serve_in_arrival_order():
