@@ -1393,17 +1393,17 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
 # Throughput: --benchmark
 # ---------------------------------------------------------------------------
 def play(run, thread_id, task, game, generator, policy):
-    """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True)."""
-    net = local_network([task]).net
+    """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True), played by
+    the rollout slot's copy theta' (compiled before the measurement starts)."""
     frames = np.zeros((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     frames[0], state = game.reset(), zero_state()
     while not run.stop.is_set():
-        with run.slots:
+        with run.slots as slot:
             n, done = 0, False
             while not done and n < T_MAX:
                 if policy:
                     with torch.no_grad():
-                        action, state = net.act(torch.from_numpy(frames), state, task, generator)
+                        action, state = run.local[slot].net.act(torch.from_numpy(frames), state, task, generator)
                 else:
                     action = int(torch.randint(TASKS[task]["n_actions"], (1,), generator=generator))
                 _, done, frame = game.step(action)
