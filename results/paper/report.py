@@ -170,7 +170,8 @@ def table1(kinds, target="battle", control=None):
             sd = lambda v: f"{v.std(ddof=1):.2f}" if len(v) > 1 else "-"   # noqa: E731
             cells = [f"{v.mean():7.2f} sd {sd(v):>5s}" if v is not None else f"{'-':>15s}" for v in columns]
             label = name + (" (control)" if subtasks == "control" else "")
-            print(f"{label + ', over seeds':24s} {'':4s} {'':8s} {' '.join(cells)}   ({len(per_seed)} seeds)")
+            seeds = f"{len(per_seed)} seed{'s' * (len(per_seed) != 1)}"
+            print(f"{label + ', over seeds':24s} {'':4s} {'':8s} {' '.join(cells)}   ({seeds})")
             means[subtasks] = columns
     print()
     for base, title in (("none", f"{target} alone (16 threads)"), ("control", f"the control ({target} alone, 8 threads)")):
@@ -233,6 +234,13 @@ def by_fifths(title, groups, task, measures):
                     cells.append("-")
             print(f"{label:30s} {','.join(str(r[0]) for r in members):>6s} {measure:8s} "
                   + " ".join(f"{c:>24s}" for c in cells))
+    print("\nlast fifth / fourth fifth (the budget rule's figure; within 10% of 1: stopped improving), each seed, "
+          "then of the seeds' means:")
+    for label, members in runs.items():
+        for measure in measures:
+            table = seed_values[label, measure]
+            by_seed = ", ".join(f"seed {run[0]} {row[4] / row[3]:.2f}" for run, row in zip(members, table))
+            print(f"  {label} {measure}: {by_seed}; means {stopped_improving(table)[0]:.3f}")
     print()
     reference = next(iter(runs))
     for label in list(runs)[1:]:
@@ -297,7 +305,7 @@ def figures(kinds, out_dir, target="battle"):
              ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"], None)]
     for filename, names, tasks, only_seed in plans:
         chosen = [p for n in names for s, p in kinds.get(n, []) if only_seed in (None, s)]
-        if not chosen:
+        if not chosen or only_seed and len({n for n in names if n in kinds}) < 2:   # rows: seed 1 of several kinds
             continue
         target = os.path.join(out_dir, filename)
         if os.path.exists(target):
