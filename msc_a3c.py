@@ -9,9 +9,10 @@ network (a four-layer CNN and an LSTM), each task keeping its own decision netwo
 Part I, from here to the line "# Part II", is the paper: its settings, eq. (1)-(6), Figure 2's
 network, the shared RMSProp and learning rates of 3.4, and Algorithm 1, in the paper's order. An
 equation's number is at the line that computes it; an erratum or a deviation is said in one sentence
-at the line it concerns. Part II is the machinery that runs the method for real (games, threads,
-faults, checkpoints, evaluation, figures, benchmark, command line); Part I names nothing defined there and
-gets what it needs (the run's shared state, a game) as arguments.
+at the line it concerns ("measured": results/deviations.md has the numbers). Part II is the
+machinery that runs the method for real (games, threads, faults, checkpoints, evaluation, figures,
+benchmark, command line); Part I names nothing defined there and gets what it needs (the run's
+shared state, a game) as arguments.
 
     python msc_a3c.py --target battle --subtasks c,cn,s      # train (Algorithm 1)
     python msc_a3c.py --eval RUN/checkpoint.pt --episodes 100 # evaluate (4.5)
@@ -38,16 +39,16 @@ N_THREADS = 16
 T_MAX = 20              # agent steps per rollout
 FRAME_SKIP = 4          # m: game frames (tics) per agent step; an update every 80 frames
 LR_LOW, LR_HIGH = 1e-4, 1e-2   # 3.4: initial rates drawn from LogUniform(1e-4, 1e-2) with --lr-sample
-LR_PERCEPTION = 1e-3    # deviation: a fixed initial eta^p by default, the draw's geometric middle (README)
-LR_HEADS = 1e-2         # deviation: a fixed initial eta_i^d for every head, the draw's top (both measured: README)
+LR_PERCEPTION = 1e-3    # deviation: a fixed initial eta^p by default, the draw's geometric middle (measured)
+LR_HEADS = 1e-2         # deviation: a fixed initial eta_i^d for every head, the draw's top (measured)
 LR_FINAL = 1e-4         # 3.4: every rate is annealed to 1e-4 (linearly: the paper does not say how)
 DEFAULT_STEPS = 10_000_000     # the master's Threshold when --steps is not given (the paper gives none)
 
 FRAME_STACK = 4         # 3.3: the input is the last four frames
-HEIGHT = WIDTH = 40     # deviation: the paper gives no input size; 40x40 grey, pooled from the screen (README)
-CONV_CHANNELS = 32      # the paper gives no layer sizes: 3x3 kernels, stride 2, ELU (README, Network)
+HEIGHT = WIDTH = 40     # deviation: the paper gives no input size; 40x40 grey, pooled from the screen (measured)
+CONV_CHANNELS = 32      # the paper gives no layer sizes: 3x3 kernels, stride 2, ELU
 LSTM_SIZE = 256         # likewise a choice
-GRAD_CLIP = 40.0        # deviation: a rollout's gradient is scaled to a global norm of at most 40 (README)
+GRAD_CLIP = 40.0        # deviation: a rollout's gradient is scaled to a global norm of at most 40
 
 # ---------------------------------------------------------------------------
 # 3.1 Preliminaries: A3C
@@ -94,7 +95,7 @@ def standardise(frames):
     grey level, so that a flat frame stays flat)."""
     x = frames.float().flatten(2)
     # Deviation: the paper does not say how frames are scaled; per frame, brightness and contrast drop out
-    # (README). Written out: torch.std_mean took 43 us on one stack here, these lines 20 (the same values).
+    # (measured). Written out: torch.std_mean took 43 us on one stack here, these lines 20 (the same values).
     x = x - x.mean(2, keepdim=True)
     std = (x.pow(2).sum(2, keepdim=True) / (x.shape[2] - 1)).sqrt_().clamp_(min=1.0)
     # Channels-last: torch's CPU convolutions run twice as fast on it here at a batch of one.
@@ -118,7 +119,7 @@ class MasterSlaveNet(nn.Module):
 
     @torch.no_grad()
     def initialise(self):
-        """Deviation: orthogonal weights, zero biases (the paper is silent; README): features keep their spread."""
+        """Deviation: orthogonal weights, zero biases (the paper is silent; measured): features keep their spread."""
         for conv in (m for m in self.cnn if isinstance(m, nn.Conv2d)):
             nn.init.orthogonal_(conv.weight, gain=math.sqrt(2))
             conv.bias.zero_()
@@ -224,7 +225,7 @@ def actor_learner(run, thread_id, task, game, generator):
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
-    scale = run.config["reward_scale"][task]                 # deviation: c, cn and s x0.01, Battle x1 (README)
+    scale = run.config["reward_scale"][task]                 # deviation: c, cn and s x0.01, Battle x1
     frames[0], state = game.reset(), zero_state()            # a new episode's stack repeats its first frame
     episode_reward, episode_length = 0.0, 0
     while run.counters[task] <= run.thresholds[task] and not run.stop.is_set():   # while T_i <= Threshold_i
@@ -316,7 +317,7 @@ SCENARIOS = os.path.join(HERE, "scenarios")
 MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1; DoomTask.step)
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
-STEPS_PER_CORE = 600           # agent steps/s per core of the 2-core benchmark (README), for the first estimate
+STEPS_PER_CORE = 600           # agent steps/s a core (results/throughput.md), for the first estimate
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
@@ -328,7 +329,7 @@ SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 EVAL_THREADS = CORES           # --eval: games played at once
-ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and README, Throughput)
+ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and results/throughput.md)
 RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
@@ -352,7 +353,7 @@ def fail(message):
 
 def compiled(fn):
     """fn as TorchScript, whose whole body runs in C++ without holding Python's GIL; fn itself (the same
-    operations, run by Python) where this torch has no TorchScript or cannot compile it (README, Throughput)."""
+    operations, run by Python) where this torch has no TorchScript or cannot compile it (results/throughput.md)."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")                   # TorchScript is deprecated in torch 2.x
@@ -544,7 +545,7 @@ class DoomTask:
             levels = [self.game.get_game_variable(v) for v in self.rising]
             if any(now > before for now, before in zip(levels, self.levels)):   # only a pickup raises them
                 self.pickups += 1
-                # Deviation: c and cn pay a medkit bonus beside the map's reward for living (README).
+                # Deviation: c and cn pay a medkit bonus beside the map's reward for living (measured).
                 reward += self.pickup_reward
             self.levels = levels
         if self.game.is_episode_finished():
@@ -721,7 +722,7 @@ class OneTask(nn.Module):
 
 class CompiledNet(MasterSlaveNet):
     """MasterSlaveNet whose forward and act are one TorchScript call each, run in C++ without Python's GIL: with
-    16 threads on 2 cores, 1.2 times the plain module's speed (README, Throughput). Compile after flattening."""
+    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md). Compile after flattening."""
 
     def compile(self):
         self.compiled = {task: compiled(OneTask(self, task)) for task in self.heads}
@@ -906,7 +907,7 @@ def watch_engines(run, workers, loop, seen):
     """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
     thread -> (call, ticks in it)."""
     # An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
-    # good (ViZDoom 1.3.2 raises nothing; README, Robustness). Such a thread cannot be woken, so the watchdog
+    # good (ViZDoom 1.3.2 raises nothing; results/robustness.md). Such a thread cannot be woken, so the watchdog
     # kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
     # holds, and another thread in its place unless the run is stopping.
     stopping = run.stop.is_set()
