@@ -12,6 +12,7 @@ import math
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")   # as msc_a3c.py: torch's own threads fight the workers on few cores
+import shutil
 import signal
 import subprocess
 import sys
@@ -1518,3 +1519,67 @@ def test_report_table1_of_a_target_without_items(tmp_path, capsys):
     line = next(row for row in out.splitlines() if row.startswith("  s+c Frag"))
     assert f"2.00 (geometric 2.00 [{2 ** (1 - half):.2f}, {2 ** (1 + half):.2f}] p = 0.29)" in line
     assert "not distinguished from 1" in line
+
+
+# ---------------------------------------------------------------------------
+# experiments.sh: the grid as rows that any runner (SLURM, xargs) can run
+# ---------------------------------------------------------------------------
+def experiments(*args, env=None, timeout=300):
+    """bash experiments.sh ARGS with this Python first on PATH (the script calls `python`)."""
+    env = dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"], **(env or {}))
+    return subprocess.run(["bash", os.path.join(HERE, "experiments.sh"), *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_any_work(tmp_path):
+    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:2000:1,2 c:none:300", "SEEDS": "1 2 3"}
+    result = experiments("--list", env=settings)
+    lines = result.stdout.splitlines()
+    assert result.returncode == 0 and len(lines) == 5, result.stdout + result.stderr   # 2 + 3 seeds
+    for k, line in enumerate(lines):
+        assert line.startswith(f"cd {HERE} && OUT=") and line.endswith(f"bash experiments.sh --row {k}"), line
+        assert "GRID=s:none:2000:1\\,2\\ c:none:300" in line and "THREADS=''" in line
+    for args, grid, words in [(["--row", "5"], settings["GRID"], "out of range: the grid has 5 rows (0 to 4)"),
+                              (["--row", "x"], settings["GRID"], "takes a row number"),
+                              (["--row"], settings["GRID"], "takes one row number"),
+                              (["--row", "0"], "s:none", "GRID row 's:none' is not"),
+                              (["--row", "0"], "s:none:ten", "GRID row 's:none:ten' is not"),
+                              (["--list"], "s:none:100:1,x", "is not"),
+                              (["--rows"], settings["GRID"], "unknown argument")]:
+        result = experiments(*args, env=dict(settings, GRID=grid))
+        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1 and words in result.stderr, \
+            (args, grid, result.stderr)
+        assert not (tmp_path / "rows").exists()
+
+
+def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(tmp_path):
+    import fcntl
+    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:2000:1", "THREADS": "2"}
+    command = experiments("--list", env=settings).stdout.splitlines()[0]
+    run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=300,   # noqa: E731
+                                 env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep
+                                          + os.environ["PATH"]))
+    row = tmp_path / "rows" / "s+none-seed1"
+    (tmp_path / "rows").mkdir()
+    with open(tmp_path / "rows" / "s+none-seed1.lock", "w") as lock:   # another runner holds the row
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        busy = run()
+    assert busy.returncode == 3 and "being run by another runner" in busy.stdout and not row.exists(), busy
+    first = run()                                       # its lock was dropped with its holder
+    assert first.returncode == 0 and (row / "row.txt").is_file(), first.stdout + first.stderr
+    assert (tmp_path / "rows" / "s+none-seed1.log").is_file() and (row / "episodes.csv.gz").is_file()
+    assert "T_s" in (row / "row.txt").read_text() and not (row / "checkpoint.pt").exists()
+    before = (row / "row.txt").stat().st_mtime_ns
+    again = run()                                       # finished: nothing is done the second time
+    assert again.returncode == 0 and "msc_a3c.py" not in again.stdout and (row / "row.txt").stat().st_mtime_ns == before
+    assert sorted(os.listdir(tmp_path / "rows")) == ["s+none-seed1", "s+none-seed1.lock", "s+none-seed1.log"]
+
+
+@pytest.mark.skipif(not all(shutil.which(t) for t in ("sbatch", "sinfo", "slurmctld", "slurmd", "munged"))
+                    or os.geteuid() != 0, reason="needs SLURM (slurmctld, slurmd, munge) and root")
+def test_slurm_runs_a_two_row_array_to_finished_rows(tmp_path):
+    result = subprocess.run(["bash", os.path.join(HERE, "results", "paper", "slurm_selftest.sh"), str(tmp_path / "slurm")],
+                            capture_output=True, text=True, timeout=600,
+                            env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]))
+    assert result.returncode == 0 and "finished rows: 2 of 2" in result.stdout, result.stdout + result.stderr
+    assert "slurm_selftest.sh: passed" in result.stdout
