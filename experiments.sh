@@ -16,7 +16,8 @@
 # A row is target:subtasks:master steps[:seeds]; seeds default to SEEDS. A finished row (row.txt in its
 # folder) is skipped, an interrupted one resumes from its checkpoint, and an evaluation is made once; a
 # row run by two runners at once runs in the first and is refused by the second with one line and exit
-# status 3 (a lock, OUT/ROW.lock, that the system drops with its holder, however it ends). Each row
+# status 3 (a lock on OUT/ROW.lock, flock's, which the system drops when its runner ends, however it
+# ends; without flock the grid runs unlocked and --row is refused). Each row
 # writes only OUT/ROW/ and OUT/ROW.* (its log and lock); bad input: one line, exit status 2.
 # A finished row drops its checkpoint and compresses its episodes.csv; a row of an EVALUATE target keeps
 # agent.pt (the weights, for --eval).
@@ -29,7 +30,8 @@ case "${1:-}" in
   "") ;;
   --list|--prepare) mode=${1#--}; [ $# -eq 1 ] || { echo "experiments.sh: $1 takes no argument; $usage" >&2; exit 2; } ;;
   --row) mode=row; row_k=${2:-}; [ $# -eq 2 ] || { echo "experiments.sh: --row takes one row number K; $usage" >&2; exit 2; }
-         case "$row_k" in ''|*[!0-9]*) echo "experiments.sh: --row K takes a row number (0, 1, ...), not '$row_k'" >&2; exit 2;; esac ;;
+         case "$row_k" in ''|*[!0-9]*) echo "experiments.sh: --row K takes a row number (0, 1, ...), not '$row_k'" >&2; exit 2;; esac
+         row_k=$((10#$row_k)) ;;                                    # 010 is 10, not octal
   *) echo "experiments.sh: unknown argument '$1'; $usage" >&2; exit 2 ;;
 esac
 SEEDS=${SEEDS:-"1 2 3"}
@@ -59,6 +61,9 @@ for row in $GRID; do
   fi
   for seed in ${row_seeds//,/ }; do ROWS+=("$target $subtasks $steps $seed"); done
 done
+if [ "$mode" = row ] && ! command -v flock > /dev/null; then
+  echo "experiments.sh: --row needs flock (util-linux) for its lock; the whole grid runs without it" >&2; exit 2
+fi
 if [ "$mode" = row ] && [ "$row_k" -ge "${#ROWS[@]}" ]; then
   echo "experiments.sh: --row $row_k is out of range: the grid has ${#ROWS[@]} rows (0 to $((${#ROWS[@]} - 1)))" >&2
   exit 2
@@ -120,8 +125,9 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
   local target=$1 subtasks=$2 steps=$3 seed=$4 name dir commit args
   name="$target+${subtasks//,/+}-seed$seed"
   dir="$OUT/$name"
-  exec 9> "$OUT/$name.lock"        # held until this runner ends; released by the system if it dies
-  if ! flock -n 9; then
+  # held until this runner ends, however it ends (the trainer it starts does not inherit it)
+  exec 9> "$OUT/$name.lock"
+  if command -v flock > /dev/null && ! flock -n 9; then
     echo "   $name is being run by another runner (its lock $OUT/$name.lock is held); not run twice"; return 3
   fi
   if [ ! -f "$dir/row.txt" ]; then
@@ -137,7 +143,7 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     fi
     commit=$(trainer_commit)
     echo "== $(date -u +%FT%TZ) $name ($commit): python msc_a3c.py ${args[*]}"
-    if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1; then
+    if ! python msc_a3c.py "${args[@]}" >> "$OUT/$name.log" 2>&1 9>&-; then
       echo "   $name stopped or failed, see $OUT/$name.log"; return 1
     fi
     finish "$dir" "$target" "$commit"
@@ -154,7 +160,7 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     # an evaluation stopped between the two leaves episodes without a summary: play them again
     rm -f "$dir/eval.episodes.csv"
     if ! python msc_a3c.py --eval "$dir/agent.pt" --episodes "$EPISODES" --seed "$EVAL_SEED" \
-        --out "$dir/eval.csv" > "$dir/eval.txt" 2>&1; then
+        --out "$dir/eval.csv" > "$dir/eval.txt" 2>&1 9>&-; then
       echo "   $name: evaluation stopped or failed, see $dir/eval.txt"; return 1
     fi
   fi
@@ -177,7 +183,7 @@ for row in "${ROWS[@]}"; do
     wait -n || failed=1
     running=$((running - 1))
   fi
-  (run_row $row) &
+  run_row $row &
   running=$((running + 1))
 done
 while [ "$running" -gt 0 ]; do

@@ -181,7 +181,7 @@ class SharedRMSProp:
 
 def anneal(counter, initial, start, end, final=LR_FINAL):
     """3.4: a rate annealed linearly from `initial` at counter `start` to `final` at `end`, then held."""
-    progress = min(max((counter - start) / (end - start), 0.0), 1.0)
+    progress = min(max((counter - start) / (end - start), 0.0), 1.0) if end > start else 1.0
     return initial + (final - initial) * progress
 
 
@@ -203,7 +203,7 @@ def thresholds(target, threads, master_steps):
     """Threshold_i of Algorithm 1 (the paper sets none): the master's is --steps; a slave's scales with its threads,
     so that every thread plays about as many steps."""
     n_master = threads.count(target)
-    return {task: max(1, master_steps * threads.count(task) // n_master) for task in dict.fromkeys(threads)}
+    return {task: master_steps * threads.count(task) // n_master for task in dict.fromkeys(threads)}
 
 
 def schedules(config):
@@ -722,9 +722,9 @@ class OneTask(nn.Module):
 
 class CompiledNet(MasterSlaveNet):
     """MasterSlaveNet whose forward and act are one TorchScript call each, run in C++ without Python's GIL: with
-    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md). Compile after flattening."""
+    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md). Script after flattening."""
 
-    def compile(self):
+    def script(self):
         self.compiled = {task: compiled(OneTask(self, task)) for task in self.heads}
         return self
 
@@ -739,12 +739,12 @@ class CompiledNet(MasterSlaveNet):
 
 @functools.lru_cache(maxsize=None)
 def torchscript_compiles():
-    """Whether this torch compiles OneTask (and so every compiled path): where it cannot, the plain code runs."""
+    """Whether this torch compiles OneTask: where it cannot, rollout slots get the plain MasterSlaveNet."""
     return not isinstance(compiled(OneTask(MasterSlaveNet({"probe": 1}), "probe")), OneTask)
 
 
 def compiled_path():
-    """What the run prints: which path acting and the update take."""
+    """What the run prints: which path the network's passes take (the loss and RMSProp are plain torch)."""
     return "acting: TorchScript" if torchscript_compiles() else "acting: eager (this torch cannot compile it)"
 
 
@@ -771,9 +771,9 @@ def local_network(tasks):
     its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
     sizes = {t: TASKS[t]["n_actions"] for t in tasks}
     net = CompiledNet(sizes) if torchscript_compiles() else MasterSlaveNet(sizes)
-    flat = parameter_groups(net)                     # before compiling: the compiled modules hold the views
+    flat = parameter_groups(net)                     # before scripting: the compiled modules hold the views
     if torchscript_compiles():
-        net.compile()
+        net.script()
     return types.SimpleNamespace(net=net, flat=flat,
                                  params={t: net.perception() + list(net.heads[t].parameters()) for t in tasks})
 
@@ -1138,10 +1138,12 @@ def load_checkpoint(path):
         fail(f"checkpoint not found: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - torch's own message runs to several lines and advises
-        # weights_only=False, unsafe for a file of unknown origin: one line instead
-        fail(f"not a readable msc_a3c checkpoint: {path} (not tensors and plain data saved by torch; "
-             f"{type(error).__name__})")
+    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
+        # Refused by weights_only, torch's message runs to several lines and advises weights_only=False,
+        # unsafe for a file of unknown origin: one line instead.
+        detail = ("torch cannot read it as tensors and plain data" if "Weights only load" in str(error)
+                  else "torch cannot read it: " + (str(error).strip().splitlines() or [""])[0][:160])
+        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
     try:
         tasks = state["config"]["tasks"]
         missing = {"perception", *tasks} - set(state["params"])
@@ -1171,7 +1173,7 @@ def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
     # saw (one thread).
     config = state["config"]
     task = config["target"]
-    local = local_network(config["tasks"])            # compiled like a rollout slot's; only read, by every game
+    local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
     results, queue, errors = [None] * episodes, collections.deque(range(episodes)), []
@@ -1431,6 +1433,10 @@ def timed(timers, key, fn):
 class TimedSlots(RolloutSlots):
     """RolloutSlots that add the time spent waiting for a slot to timers[thread]["wait"]."""
 
+    def __init__(self, n, timers):
+        super().__init__(n)
+        self.timers = timers
+
     def __enter__(self):
         return timed(self.timers, "wait", super().__enter__)()
 
@@ -1453,8 +1459,7 @@ def benchmark(config, seconds, make_env=None):
             return game
 
         run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}), timed_game, threads=threads)
-        run.slots = TimedSlots(len(run.local))
-        run.slots.timers = timers
+        run.slots = TimedSlots(len(run.local), timers)
         for optimizer in run.optimizers.values():
             optimizer.step = timed(timers, "update", optimizer.step)
         window = {}
@@ -1655,7 +1660,7 @@ def continued(reached, counters, ends):
     schedule = {}
     for name, (_, _, end) in ends.items():
         counter = counters["T" if name == "perception" else name]
-        schedule[name] = (anneal(counter, *reached[name]), counter, max(end, counter + 1))
+        schedule[name] = (anneal(counter, *reached[name]), counter, end)
     return schedule
 
 
@@ -1706,16 +1711,19 @@ def main(argv=None):
         config, state = make_config(args), None
         if not args.benchmark and os.path.exists(config["run_dir"]):
             fail(f"run folder {config['run_dir']} exists; choose another --run-dir, or --resume it")
-    try:
-        make_engine_folder()
-    except OSError as error:
-        fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
-             f"there ({error.strerror}); run from a writable folder")
-    if not (args.eval or args.benchmark or state):
+    new_folder = not (args.eval or args.benchmark or args.resume)
+    if new_folder:
         try:
             os.makedirs(config["run_dir"])
         except OSError as error:
             fail(f"run folder {config['run_dir']} cannot be made ({error.strerror}); choose another --run-dir")
+    try:
+        make_engine_folder()
+    except OSError as error:
+        if new_folder:
+            os.rmdir(config["run_dir"])           # made just now, and empty: bad input leaves nothing
+        fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
+             f"there ({error.strerror}); run from a writable folder")
     global ENGINE_CLEANER
     if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it

@@ -152,6 +152,7 @@ def test_anneal_linear_to_final():
     assert msc.anneal(30, 3e-4, 0, 60, final=1e-4) == pytest.approx(2e-4)
     # from 5e-4 at counter 100 to 1e-4 at 300: a quarter of the way at 150
     assert msc.anneal(150, 5e-4, 100, 300) == pytest.approx(4e-4) and msc.anneal(50, 5e-4, 100, 300) == 5e-4
+    assert msc.anneal(5, 1e-2, 0, 0) == pytest.approx(1e-4)         # nothing to anneal over (a Threshold of 0)
 
 
 def test_log_uniform_rates():
@@ -222,8 +223,7 @@ def test_assign_threads_and_thresholds():
     assert sorted(msc.assign_threads("cn", ["c"], 3)) == ["c", "cn", "cn"]
     assert [msc.assign_threads("battle", ["c", "cn", "s"], 4).count(t) for t in ("battle", "c", "cn", "s")] == [1, 1, 1, 1]
     assert msc.thresholds("battle", threads, 1000) == {"battle": 1000, "c": 375, "cn": 375, "s": 250}
-    # at least 1: a slave's Threshold of 0 would leave anneal nothing to anneal over
-    assert msc.thresholds("battle", threads, 2) == {"battle": 2, "c": 1, "cn": 1, "s": 1}
+
 
 
 def test_rollout_slots_hold_back_the_rest_and_serve_in_arrival_order():
@@ -666,7 +666,8 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
             msc.main(["--eval", str(tmp_path / name)])
         err = capsys.readouterr().err.strip()
         assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "weights_only" not in err, err
-        assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} (not tensors")
+        assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} (")
+        assert "torch cannot read it" in err
 
 
 def test_resume_refuses_other_tasks(tmp_path, capsys):

@@ -239,8 +239,10 @@ def by_fifths(title, groups, task, measures):
     for label, members in runs.items():
         for measure in measures:
             table = seed_values[label, measure]
-            by_seed = ", ".join(f"seed {run[0]} {row[4] / row[3]:.2f}" for run, row in zip(members, table))
-            print(f"  {label} {measure}: {by_seed}; means {stopped_improving(table)[0]:.3f}")
+            ratios = [fifth_ratio(row[None]) for row in table] + [fifth_ratio(table)]   # each seed, then the means
+            text = [f"{r:.{2 if k < len(table) else 3}f}" if r is not None else "-" for k, r in enumerate(ratios)]
+            by_seed = ", ".join(f"seed {run[0]} {t}" for run, t in zip(members, text))
+            print(f"  {label} {measure}: {by_seed}; means {text[-1]}")
     print()
     reference = next(iter(runs))
     for label in list(runs)[1:]:
@@ -261,6 +263,16 @@ def by_fifths(title, groups, task, measures):
     if len(runs) > 1:
         print("  (difference of the seed means; 95% interval and two-sided p by Welch over seeds)\n")
     return seed_values
+
+
+def fifth_ratio(by_fifth):
+    """stopped_improving's ratio, or None where the fourth or the last fifth has no episodes or the fourth's
+    mean is not above 0 (by_fifth: one row per seed)."""
+    fifths = np.asarray(by_fifth, float)[:, 3:5]
+    if np.isnan(fifths).all(axis=0).any():
+        return None
+    fourth, last = np.nanmean(fifths, axis=0)
+    return last / fourth if fourth > 0 else None
 
 
 def stopped_improving(by_fifth):
@@ -305,7 +317,8 @@ def figures(kinds, out_dir, target="battle"):
              ("fig6-cn.png", ["cn+none", "cn+c", "cn+s"], ["cn"], None)]
     for filename, names, tasks, only_seed in plans:
         chosen = [p for n in names for s, p in kinds.get(n, []) if only_seed in (None, s)]
-        if not chosen or only_seed and len({n for n in names if n in kinds}) < 2:   # rows: seed 1 of several kinds
+        kinds_drawn = {n for n in names for s, _ in kinds.get(n, []) if only_seed in (None, s)}
+        if not chosen or only_seed and len(kinds_drawn) < 2:        # the rows figure: seed 1 of several kinds
             continue
         target = os.path.join(out_dir, filename)
         if os.path.exists(target):
