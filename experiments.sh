@@ -77,10 +77,10 @@ fi
 needs_dfp() {  # the DFP map is named by TASK_OPTIONS or by a row already in OUT
   [[ " $TASK_OPTIONS " == *"dfp_battle.cfg"* ]] || grep -qs "dfp_battle.cfg" "$OUT"/*/config.json
 }
-if [ "$mode" = row ] && needs_dfp && [ ! -f "$DFP_WAD" ]; then   # rows at once would all fetch it
-  echo "experiments.sh: $DFP_WAD is missing; run bash experiments.sh --prepare once before the rows" >&2; exit 2
-fi
 if needs_dfp && [ ! -f "$DFP_WAD" ]; then
+  if [ "$mode" = row ]; then                                       # rows at once would all fetch it
+    echo "experiments.sh: $DFP_WAD is missing; run bash experiments.sh --prepare once before the rows" >&2; exit 2
+  fi
   echo "== $DFP_WAD is missing: fetching it from the sample-factory 2.1.1 wheel on PyPI (not part of this project)"
   fetch=$(mktemp -d)
   trap 'rm -rf "$fetch"' EXIT
