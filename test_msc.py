@@ -4,6 +4,7 @@ environment, real ViZDoom runs, and the faults a long run must survive.
     python -m pytest -q test_msc.py
 """
 import collections
+import contextlib
 import csv
 import glob
 import gzip
@@ -425,8 +426,9 @@ class RolloutGame:
 
 
 def by_hand_forward(p, stacks, h, c, task):
-    """Figure 2 written out with torch primitives: standardise each frame, four conv + ELU, LSTM gates, head."""
-    outputs = []
+    """Figure 2 written out with torch primitives: standardise each frame, four conv + ELU, LSTM gates, head
+    -> logits, values and the LSTM state (h, c) after each stack."""
+    outputs, states = [], []
     for stack in stacks:
         x = stack.double().reshape(msc.FRAME_STACK, -1)
         x = x - x.mean(1, keepdim=True)
@@ -440,45 +442,33 @@ def by_hand_forward(p, stacks, h, c, task):
         h = torch.sigmoid(o) * torch.tanh(c)
         w, b = p["heads"][task]
         outputs.append(h @ w.T + b)
+        states.append((h.detach(), c.detach()))
     out = torch.cat(outputs)
-    return out[:, :-1], out[:, -1]
+    return out[:, :-1], out[:, -1], states
 
 
-@pytest.mark.parametrize("case", ["t_max, bootstrapped, clipped", "terminal, unclipped"])
-def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
-    config = tiny_config(tmp_path, "--lr-perception", "2e-3", "--lr-heads", "5e-3")   # c master, s slave
-    config["thresholds"] = {"c": 5000, "s": 3000}          # T is annealed over 8,000, T_s over 3,000
-    bootstrapped = case.startswith("t_max")
-    n = msc.T_MAX if bootstrapped else 7
-    raw = [20.0 * (-1) ** k + 5 * k for k in range(n)] if bootstrapped else [float(k % 3) for k in range(n)]
-    run = msc.new_run(config, make_env=None)
-    game = RolloutGame(run, raw, None if bootstrapped else n, stop_at=n)
-    run.counters.update(T=1500, c=1200, s=300)
-    torch.manual_seed(7)
-    for opt in run.optimizers.values():                    # RMSProp's g as a long run leaves it, not zero
-        opt.g.uniform_(0.0, 0.05)
-    before = shared_pieces(run)
-    g_before = {k: o.g.clone() for k, o in run.optimizers.items()}
-    for local in run.local:                                # theta' is stale: the rollout must synchronise it
-        for param in local.net.parameters():
-            param.data.normal_()
-    msc.actor_learner(run, 1, "s", game, torch.Generator().manual_seed(11))
-
-    # By hand: the frames seen, the policy from theta (= theta'), its actions, eq. (1), the loss, the clip
-    stacks, stack = [], torch.from_numpy(np.repeat(game.screens[:1], msc.FRAME_STACK, 0))
-    for t in range(n + (1 if bootstrapped else 0)):
+def stacks_of(screens):
+    """The stacks of four frames an episode's screens make: the first repeated, then one shifted in a step."""
+    stack, stacks = torch.from_numpy(np.repeat(screens[:1], msc.FRAME_STACK, 0)), []
+    for t in range(len(screens)):
         stacks.append(stack)
-        stack = torch.cat([stack[1:], torch.from_numpy(game.screens[t + 1:t + 2])])
+        stack = torch.cat([stack[1:], torch.from_numpy(screens[t + 1:t + 2])])
+    return stacks
+
+
+def by_hand_rollout(before, g_before, stacks, state, raw, actions, replay, bootstrapped, eta_p, eta_s):
+    """One rollout of Shoot's head by hand, in float64, from the shared theta `before` (theta' = theta) and the
+    LSTM state at t_start: asserts the actions replay from `replay`, returns (theta and g expected after the
+    update, the norm before the clip, the acting LSTM state after the last step)."""
+    n = len(raw)
     def leaf(x):                                           # in float64: the code's float32 rounding shows
         return x.double().requires_grad_()
     leaves = {"convs": [(leaf(w), leaf(b)) for w, b in before["convs"]],
               **{k: leaf(before[k]) for k in ("w_ih", "w_hh", "b_ih", "b_hh")},
               "heads": {"s": tuple(leaf(x) for x in before["heads"]["s"])}}
-    zeros = torch.zeros(1, msc.LSTM_SIZE, dtype=torch.float64)
-    logits, values = by_hand_forward(leaves, stacks, zeros, zeros, "s")
-    replay = torch.Generator().manual_seed(11)             # a_t ~ pi(. | s_t), one draw a step
-    assert game.actions == [int(torch.multinomial(F.softmax(logits[t:t + 1].detach().float(), 1), 1, generator=replay))
-                            for t in range(n)]
+    logits, values, states = by_hand_forward(leaves, stacks[:n + bootstrapped], *state, "s")
+    assert actions == [int(torch.multinomial(F.softmax(logits[t:t + 1].detach().float(), 1), 1, generator=replay))
+                       for t in range(n)]                  # a_t ~ pi(. | s_t), one draw a step
     R = float(values[n].detach()) if bootstrapped else 0.0          # V(s_t) of the state after the rollout, or 0
     returns = []
     for r in reversed(raw):
@@ -488,39 +478,139 @@ def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
     log_pi = F.log_softmax(logits[:n], 1)
     advantage = (returns - values[:n]).detach()
     entropy = -(log_pi.exp() * log_pi).sum(1)
-    loss = (-(log_pi[torch.arange(n), torch.tensor(game.actions)] * advantage) - 0.01 * entropy
+    loss = (-(log_pi[torch.arange(n), torch.tensor(actions)] * advantage) - 0.01 * entropy
             + 0.5 * (returns - values[:n]) ** 2).sum()
     perception = [x for wb in leaves["convs"] for x in wb] + [leaves[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
     grads = torch.autograd.grad(loss, perception + list(leaves["heads"]["s"]))
     norm = float(torch.sqrt(sum((g ** 2).sum() for g in grads)))
-    assert (norm > 40) == bootstrapped, norm               # case A clips, case B does not
-    grads = [g * min(1.0, 40.0 / norm) for g in grads]   # g below: to 1e-3 relative, as torch's float32 norm of
-                                                         # 400k elements is off by about 5e-5 (d^2 doubles it)
-    eta_p = 2e-3 + (1e-4 - 2e-3) * (1500 + n) / 8000       # annealed with T over all thresholds
-    eta_s = 5e-3 + (1e-4 - 5e-3) * (300 + n) / 3000        # annealed with T_s over Threshold_s
+    grads = [g * min(1.0, 40.0 / norm) for g in grads]
 
     def rmsprop(theta, g, d, eta):                         # eq. (5), then eq. (6)
         g = 0.99 * g.double() + 0.01 * d * d
         return theta.double() - eta * d / torch.sqrt(g + 0.1), g
 
-    after = shared_pieces(run)
-    old = [x for wb in before["convs"] for x in wb] + [before[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
-    new = [x for wb in after["convs"] for x in wb] + [after[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
+    old = perception_pieces(before)
     g_p = split_like(g_before["perception"], old)
-    g_p_new = split_like(run.optimizers["perception"].g, old)
-    for theta, theta_new, g, g_new, d in zip(old, new, g_p, g_p_new, grads[:len(old)]):
-        expected, expected_g = rmsprop(theta, g, d, eta_p)
-        assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
     g_s = split_like(g_before["s"], before["heads"]["s"])
-    g_s_new = split_like(run.optimizers["s"].g, before["heads"]["s"])
-    for theta, theta_new, g, g_new, d in zip(before["heads"]["s"], after["heads"]["s"], g_s, g_s_new, grads[len(old):]):
-        expected, expected_g = rmsprop(theta, g, d, eta_s)
-        assert torch.allclose(theta_new.double(), expected, atol=1e-6, rtol=0) and torch.allclose(g_new.double(), expected_g, rtol=1e-3, atol=1e-8)
+    expected = [rmsprop(theta, g, d, eta_p) for theta, g, d in zip(old, g_p, grads[:len(old)])]
+    expected += [rmsprop(theta, g, d, eta_s) for theta, g, d in zip(before["heads"]["s"], g_s, grads[len(old):])]
+    return expected, norm, states[n - 1]
+
+
+def assert_update(before, after, g_before, g_after, expected):
+    """The shared theta and RMSProp g after an update of Shoot's head are `expected` (g below: to 1e-3 relative,
+    as torch's float32 norm of 400k elements is off by about 5e-5, and d^2 doubles it); the other head untouched."""
+    old, new = perception_pieces(before) + list(before["heads"]["s"]), perception_pieces(after) + list(after["heads"]["s"])
+    g_new = split_like(g_after["perception"], perception_pieces(before)) + split_like(g_after["s"], before["heads"]["s"])
+    for theta, theta_new, g, (expected_theta, expected_g) in zip(old, new, g_new, expected):
+        assert torch.allclose(theta_new.double(), expected_theta, atol=1e-6, rtol=0)
+        assert torch.allclose(g.double(), expected_g, rtol=1e-3, atol=1e-8)
         assert not torch.equal(theta_new, theta)           # the update landed in the shared theta
     for theta, theta_new in zip(before["heads"]["c"], after["heads"]["c"]):   # the other head: untouched
         assert torch.equal(theta, theta_new)
-    assert torch.equal(run.optimizers["c"].g, g_before["c"])
+    assert torch.equal(g_after["c"], g_before["c"])
+
+
+def one_rollout_run(tmp_path):
+    """c master, s slave; T at 1,500 of 8,000 (perception's schedule), T_s at 300 of 3,000; RMSProp's g as a long
+    run leaves it, not zero; every slot's theta' stale, so that a rollout must synchronise it."""
+    config = tiny_config(tmp_path, "--lr-perception", "2e-3", "--lr-heads", "5e-3")
+    config["thresholds"] = {"c": 5000, "s": 3000}
+    run = msc.new_run(config, make_env=None)
+    run.counters.update(T=1500, c=1200, s=300)
+    torch.manual_seed(7)
+    for opt in run.optimizers.values():
+        opt.g.uniform_(0.0, 0.05)
+    for local in run.local:
+        for param in local.net.parameters():
+            param.data.normal_()
+    return run
+
+
+def rates(T, T_s):
+    """eta^p annealed with T over all thresholds (8,000), eta_s^d with T_s over Threshold_s (3,000)."""
+    return 2e-3 + (1e-4 - 2e-3) * T / 8000, 5e-3 + (1e-4 - 5e-3) * T_s / 3000
+
+
+@pytest.mark.parametrize("case", ["t_max, bootstrapped, clipped", "terminal, unclipped"])
+def test_one_rollout_of_actor_learner_is_algorithm_1(tmp_path, case):
+    bootstrapped = case.startswith("t_max")
+    n = msc.T_MAX if bootstrapped else 7
+    raw = [20.0 * (-1) ** k + 5 * k for k in range(n)] if bootstrapped else [float(k % 3) for k in range(n)]
+    run = one_rollout_run(tmp_path)
+    game = RolloutGame(run, raw, None if bootstrapped else n, stop_at=n)
+    before = shared_pieces(run)
+    g_before = {k: o.g.clone() for k, o in run.optimizers.items()}
+    msc.actor_learner(run, 1, "s", game, torch.Generator().manual_seed(11))
+    zeros = torch.zeros(1, msc.LSTM_SIZE, dtype=torch.float64)
+    expected, norm, _ = by_hand_rollout(before, g_before, stacks_of(game.screens), (zeros, zeros), raw,
+                                        game.actions, torch.Generator().manual_seed(11), bootstrapped,
+                                        *rates(1500 + n, 300 + n))
+    assert (norm > 40) == bootstrapped, norm               # case A clips, case B does not
+    assert_update(before, shared_pieces(run), g_before, {k: o.g for k, o in run.optimizers.items()}, expected)
     assert run.counters == {"T": 1500 + n, "c": 1200, "s": 300 + n}        # T and T_s advanced by n, T_c not
+
+
+class EpisodesGame:
+    """A scripted game of episodes of `length` steps, each on screens of its own; it records the actions, and
+    snapshots of the shared theta and g are taken at each update (just before the perception step)."""
+    asked = answered = 0
+
+    def __init__(self, run, length, stop_at):
+        self.run, self.length, self.stop_at = run, length, stop_at
+        self.rng = np.random.default_rng(3)
+        self.episodes, self.actions, self.k = [], [], 0
+
+    def reset(self, seed=None):
+        self.episodes.append(self.rng.integers(0, 256, (self.length + 1, msc.HEIGHT, msc.WIDTH), dtype=np.uint8))
+        self.t = 0
+        return self.episodes[-1][0]
+
+    def reward(self, k):
+        return 20.0 * (-1) ** k + 3 * (k % 7)
+
+    def step(self, action):
+        self.actions.append(int(action))
+        reward = self.reward(self.k)
+        self.k, self.t = self.k + 1, self.t + 1
+        if self.k == self.stop_at:
+            self.run.stop.set()
+        done = self.t >= self.length
+        return reward, done, None if done else self.episodes[-1][self.t]
+
+    def measures(self):
+        return {}
+
+
+def test_two_rollouts_of_one_episode_then_the_next_episode_are_algorithm_1(tmp_path):
+    # An episode of 25 steps: a t_max rollout, then 5 steps to its terminal state (the LSTM state and the frames
+    # carried over from the first), then a new episode (the LSTM state zero, its first frame repeated), stopped
+    # after 4 steps (bootstrapped from V(s_t)).
+    run = one_rollout_run(tmp_path)
+    game = EpisodesGame(run, 25, stop_at=29)
+    snapshots, real_step = [], run.optimizers["perception"].step
+
+    def snapshot_then_step(d, lr):
+        snapshots.append((shared_pieces(run), {k: o.g.clone() for k, o in run.optimizers.items()}))
+        real_step(d, lr)
+
+    run.optimizers["perception"].step = snapshot_then_step
+    msc.actor_learner(run, 1, "s", game, torch.Generator().manual_seed(11))
+    snapshots.append((shared_pieces(run), {k: o.g.clone() for k, o in run.optimizers.items()}))
+    assert len(snapshots) == 4 and len(game.episodes) == 2 and len(game.actions) == 29
+    first, second = stacks_of(game.episodes[0]), stacks_of(game.episodes[1])
+    zeros = torch.zeros(1, msc.LSTM_SIZE, dtype=torch.float64)
+    replay = torch.Generator().manual_seed(11)
+    rollouts = [(first[:21], 0, 20, True), (first[20:25], 20, 25, False), (second[:5], 25, 29, True)]
+    state, T = (zeros, zeros), 1500
+    for k, (stacks, start, end, bootstrapped) in enumerate(rollouts):
+        if k == 2:
+            state = (zeros, zeros)                          # a new episode: the LSTM state from zero
+        T += end - start
+        expected, _, state = by_hand_rollout(*snapshots[k], stacks, state, [game.reward(i) for i in range(start, end)],
+                                             game.actions[start:end], replay, bootstrapped, *rates(T, T - 1200))
+        assert_update(snapshots[k][0], snapshots[k + 1][0], snapshots[k][1], snapshots[k + 1][1], expected)
+    assert run.counters == {"T": 1529, "c": 1200, "s": 329}
 
 
 def split_like(flat, tensors):
@@ -537,6 +627,11 @@ def shared_pieces(run):
             (("w_ih", "weight_ih_l0"), ("w_hh", "weight_hh_l0"), ("b_ih", "bias_ih_l0"), ("b_hh", "bias_hh_l0"))}
     return {"convs": [(c.weight.detach().clone(), c.bias.detach().clone()) for c in convs_of(net)], **lstm,
             "heads": {t: (h.weight.detach().clone(), h.bias.detach().clone()) for t, h in net.heads.items()}}
+
+
+def perception_pieces(pieces):
+    """theta^p of shared_pieces as a list: each conv's weight and bias, then the LSTM's four tensors."""
+    return [x for wb in pieces["convs"] for x in wb] + [pieces[k] for k in ("w_ih", "w_hh", "b_ih", "b_hh")]
 
 
 # ---------------------------------------------------------------------------
@@ -812,6 +907,95 @@ def test_resume_with_more_steps_anneals_on_from_the_rate_reached():
     # a finished run extended: it stays at the final rate (the old rule jumped back to about 5.5e-4 here)
     assert msc.continued(reached, {"T": 2000, "c": 1000}, ends)["perception"] == pytest.approx((1e-4, 2000, 4000))
 
+
+class OneStepEnv:
+    """Every episode is one step on the same frame (whatever the seed), paying 100 raw for action 0: a run
+    interrupted between rollouts and resumed plays on exactly as one that was never stopped."""
+    asked = answered = 0
+    FRAME = np.random.default_rng(0).integers(0, 256, (msc.HEIGHT, msc.WIDTH), dtype=np.uint8)
+
+    def __init__(self, task, seed, actions=None, interrupt_at=None):
+        self.actions, self.interrupt_at = [] if actions is None else actions, interrupt_at
+
+    def reset(self, seed=None):
+        return self.FRAME
+
+    def step(self, action):
+        self.actions.append(int(action))
+        if len(self.actions) == self.interrupt_at:           # in a worker, once train's handler is in
+            os.kill(os.getpid(), signal.SIGINT)
+        return (100.0 if action == 0 else 0.0), True, None
+
+    def measures(self):
+        return {"health": 0.0, "medkits": 0.0}
+
+    def close(self):
+        pass
+
+    def kill(self):
+        pass
+
+
+def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeypatch):
+    args = ["--target", "c", "--subtasks", "none", "--threads", "1", "--steps", "400",
+            "--lr-perception", "2e-3", "--lr-heads", "5e-3"]
+    straight, stopped = [], []
+    config = msc.make_config(msc.parse_args(args + ["--run-dir", str(tmp_path / "straight")]))
+    os.makedirs(config["run_dir"])
+    msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, straight))
+    config = msc.make_config(msc.parse_args(args + ["--run-dir", str(tmp_path / "stopped")]))
+    os.makedirs(config["run_dir"])
+    with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
+        json.dump(config, f)
+    counters, run = msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=150))
+    T0 = counters["T"]
+    assert run.signal == signal.SIGINT and 150 <= T0 < 400, T0
+    rates = []                                               # (network size, rate) of each RMSProp step
+    real_step = msc.SharedRMSProp.step
+    monkeypatch.setattr(msc.SharedRMSProp, "step", lambda self, d, lr: (rates.append((d.numel(), lr)),
+                                                                         real_step(self, d, lr)))
+    monkeypatch.setattr(msc, "training_games", lambda config: lambda task, seed: OneStepEnv(task, seed, stopped))
+    assert msc.main(["--resume", config["run_dir"]]) == 0     # no --steps: the usual resume
+    # one step a rollout: the first update after the resume is at T = T_c = T0 + 1, of 400 (both thresholds)
+    head = msc.TASKS["c"]["n_actions"] + 1
+    assert rates[0][1] == pytest.approx(2e-3 + (1e-4 - 2e-3) * (T0 + 1) / 400, rel=1e-12)
+    assert rates[1] == (head * (msc.LSTM_SIZE + 1), pytest.approx(5e-3 + (1e-4 - 5e-3) * (T0 + 1) / 400, rel=1e-12))
+    assert len(rates) == 2 * (401 - T0)                      # on to T_c = 401, past the threshold
+    # the action sampling went on from its saved state: every action after the stop is the one sampled by the
+    # run never stopped, and so are the weights and RMSProp statistics at the end
+    assert len(stopped) == len(straight) == 401 and stopped == straight
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=True)
+    assert a["counters"] == b["counters"] == {"T": 401, "c": 401}
+    for name in a["params"]:
+        assert torch.equal(a["params"][name], b["params"][name]) and torch.equal(a["rmsprop_g"][name], b["rmsprop_g"][name])
+    assert b["config"]["resumes"] == 1
+
+
+def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, monkeypatch):
+    config = tiny_config(tmp_path, "--steps", "700")           # about 3.5 s at 100 steps/s a thread
+    where = [os.path.join(config["run_dir"], "checkpoint.pt")]
+    seen = {}                                                # mtime -> T of each checkpoint the games saw
+
+    class SlowEnv(CueEnv):
+        def step(self, action):
+            time.sleep(0.01)
+            with contextlib.suppress(OSError):               # not yet written, or being replaced
+                mtime = os.stat(where[0]).st_mtime_ns
+                if mtime not in seen:
+                    seen[mtime] = torch.load(where[0], weights_only=True)["counters"]["T"]
+            return super().step(action)
+
+    monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 1.0)
+    counters, _ = msc.train(config, make_env=SlowEnv)
+    during = sorted(seen.values())
+    assert len(during) >= 2 and 0 < during[0] < during[-1] < counters["T"], (during, counters)
+    monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 300.0)     # the default: none within a short run
+    seen.clear()
+    config = tiny_config(tmp_path, "--steps", "300", name="default")
+    where[0] = os.path.join(config["run_dir"], "checkpoint.pt")
+    msc.train(config, make_env=SlowEnv)
+    assert not seen
 
 
 def test_committed_agents_still_load_and_play_the_episodes_they_played_before():
