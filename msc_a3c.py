@@ -292,12 +292,15 @@ def actor_learner(run, thread_id, task, game, generator):
 # machine: real games, 16 threads on few cores, engines that may die, Ctrl-C, resume, evaluation and figures.
 import argparse
 import collections
+import contextlib
 import csv
 import ctypes
+import fcntl
 import functools
 import gzip
 import glob
 import hashlib
+import io
 import json
 import re
 import resource
@@ -345,10 +348,10 @@ ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorExc
                  vizdoom.SharedMemoryException)
 
 
-def fail(message):
-    """Bad input: one line on stderr and exit status 2, before any work starts."""
+def fail(message, status=2):
+    """Bad input: one line on stderr and exit status 2 (3: the run is busy), before any work starts."""
     print(f"msc_a3c.py: error: {message}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(status)
 
 
 def compiled(fn):
@@ -416,7 +419,7 @@ def read_cfg(path):
 
 def file_digest(path):
     with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def task_from_cfg(spec, path):
@@ -511,8 +514,16 @@ class DoomTask:
         game.set_seed(int(seed) % (2 ** 31))
         make_engine_folder()
         game.init()
-        self.engine = register_engine(game)                 # its process: pid and start time
         self.game = game
+        # Its engine process, by pid and start time, told to the engine cleaner if main started one (one write
+        # under PIPE_BUF: atomic among threads); an engine that died at once leaves only its files to clean.
+        instance_id, started = game.get_instance_id(), 0
+        pid = engine_pid(instance_id)
+        with contextlib.suppress(OSError):
+            started = start_time(pid) if pid else 0
+        self.engine = (pid, started)
+        if ENGINE_CLEANER is not None:
+            os.write(ENGINE_CLEANER, f"{pid} {started} {instance_id}\n".encode())
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
         self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
         self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
@@ -561,7 +572,9 @@ class DoomTask:
         return measures
 
     def close(self):
-        self.game.close()
+        """End the game; an engine already dead is no error."""
+        with contextlib.suppress(*ENGINE_ERRORS):
+            self.game.close()
 
     def kill(self):
         """SIGKILL the engine, if it still runs: watch_engines' remedy for one that stopped answering."""
@@ -580,34 +593,15 @@ def training_games(config):
 def engine_pid(instance_id):
     """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
     helper thread of ViZDoom's, so every thread's children are searched), or None."""
-    for pid in engine_children():
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                if instance_id.encode() in f.read().split(b"\0"):
-                    return pid
-        except OSError:
-            pass
-    return None
-
-
-def engine_children():
-    """This process's child processes that are vizdoom engines (not the engine cleaner)."""
-    pids = []
     for children in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
-        try:
-            with open(children) as f:
-                pids += [int(p) for p in f.read().split()]
-        except OSError:
-            pass
-    return [pid for pid in pids if process_name(pid) == "vizdoom"]
-
-
-def process_name(pid):
-    try:
-        with open(f"/proc/{pid}/comm") as f:
-            return f.read().strip()
-    except OSError:                        # gone
-        return None
+        pids = []
+        with contextlib.suppress(OSError), open(children) as f:
+            pids = f.read().split()
+        for pid in pids:
+            with contextlib.suppress(OSError), open(f"/proc/{pid}/cmdline", "rb") as f:
+                if instance_id.encode() in f.read().split(b"\0"):
+                    return int(pid)
+    return None
 
 
 def start_time(pid):
@@ -616,26 +610,26 @@ def start_time(pid):
         return f.read().rpartition(")")[2].split()[19]
 
 
+def kill_engine(pid, started):
+    """SIGKILL the engine `pid` if that very process (its start time `started`) still runs."""
+    with contextlib.suppress(OSError):     # gone already
+        with open(f"/proc/{pid}/comm") as f:
+            if f.read().strip() == "vizdoom" and start_time(pid) == str(started):
+                os.kill(int(pid), signal.SIGKILL)
+
+
 def start_engine_cleaner():
-    """Fork the engine cleaner (Linux) and return the pipe's end to which register_engine writes."""
+    """Fork the engine cleaner (Linux) and return the pipe's end to which each DoomTask writes its engine."""
     read, write = os.pipe()
     if os.fork() == 0:                     # the cleaner: plain Python only, no torch, no threads
-        os.close(write)
+        os.closerange(3, read)             # nothing but the pipe: not the run folder's lock, say
+        os.closerange(read + 1, os.sysconf("SC_OPEN_MAX"))
         try:
             engine_cleaner(read)
         finally:
             os._exit(0)
     os.close(read)
     return write
-
-
-def kill_engine(pid, started):
-    """SIGKILL the engine `pid` if that very process (its start time `started`) still runs."""
-    try:
-        if process_name(pid) == "vizdoom" and start_time(pid) == str(started):
-            os.kill(int(pid), signal.SIGKILL)
-    except OSError:                        # gone already
-        pass
 
 
 def engine_cleaner(pipe):
@@ -654,44 +648,33 @@ def engine_cleaner(pipe):
         kill_engine(pid, started)
     for _, _, instance_id in engines:      # ViZDoom's shared memory and its two message queues
         for kind in ("SM", "MQCtr", "MQDoom"):
-            try:
+            with contextlib.suppress(OSError):
                 os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
-            except OSError:
-                pass
 
 
-def register_engine(game):
-    """The pid and start time of the engine `game` has just started, told to the engine cleaner if main
-    started one."""
-    instance_id = game.get_instance_id()
-    pid = engine_pid(instance_id)
-    try:
-        started = start_time(pid) if pid else 0
-    except OSError:                        # the engine died at once: nothing to clean but its files
-        started = 0
-    if ENGINE_CLEANER is not None:         # one write under PIPE_BUF: atomic among threads
-        os.write(ENGINE_CLEANER, f"{pid} {started} {instance_id}\n".encode())
-    return pid, started
+# ---------------------------------------------------------------------------
+# Signals: one handler for the whole program
+# ---------------------------------------------------------------------------
+# Its state, in one place: the run being trained (train sets it), the first stop signal and when it came, and
+# whether the last run's final checkpoint is written (then there is nothing left to save).
+SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
 
 
-def kill_engines():
-    """Kill this process's child processes (the vizdoom engines), which outlive a parent that exits at once."""
-    for pid in engine_children():
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except OSError:
-            pass
-
-
-def leave_cleanly(signum, _frame):
-    """The command line outside a training run: a stop signal unwinds, closing games, and exits 128 + signal."""
-    raise SystemExit(128 + signum)
-
-
-def quit_at_once(signum, _frame):
-    """Leave now, killing the engines: a second Ctrl-C, or any signal once the run's checkpoint is written."""
-    kill_engines()
-    os._exit(128 + signum)
+def on_signal(signum, _frame):
+    """Ctrl-C and SIGTERM. Outside a training run: unwind (games close) and exit 128 + signal. In one, the first
+    stops the workers and writes a checkpoint; a repeat, or any signal once it is written, exits at once (the
+    engine cleaner kills the engines; the last checkpoint is whole)."""
+    if SIGNALS.written:
+        os._exit(128 + signum)
+    if SIGNALS.run is None:
+        raise SystemExit(128 + signum)
+    if SIGNALS.first is None:
+        SIGNALS.first, SIGNALS.at = signum, time.time()
+        SIGNALS.run.stop.set()
+        print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
+              f"(again to quit at once)", file=sys.stderr, flush=True)
+    elif time.time() - SIGNALS.at >= SAME_SIGNAL_SECONDS:   # timeout(1) signals us, then our group: one signal
+        os._exit(128 + signum)
 
 
 # ---------------------------------------------------------------------------
@@ -827,116 +810,14 @@ class RolloutSlots:
 
 def batch_scheduling():
     """Linux: mark this thread, and the engine it starts, as a batch job, preempted less on wake-ups."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):   # not Linux, or a sandbox that refuses it: only slower
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (AttributeError, OSError):      # not Linux, or a sandbox that refuses it: only slower
-        pass
 
 
 def limit_malloc_arenas(n=MALLOC_ARENAS):
     """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
-    try:
-        ctypes.CDLL(None).mallopt(-8, n)       # -8 is M_ARENA_MAX
-    except (OSError, AttributeError):          # not glibc (macOS, musl): nothing to do
-        pass
-
-
-def start_game(make_env, task, seed, stop):
-    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
-    for attempt in range(1, MAX_GAME_STARTS + 1):
-        try:
-            return make_env(task, seed + attempt - 1)
-        except ENGINE_ERRORS as error:
-            if attempt == MAX_GAME_STARTS or stop.is_set():
-                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
-            time.sleep(0.5)
-
-
-def close_quietly(env):
-    """Close a game whose engine may already be dead."""
-    try:
-        env.close()
-    except ENGINE_ERRORS:
-        pass
-
-
-def worker(run, thread_id, task, loop=None, replaced=False):
-    """A worker thread: its game and RNG, then `loop` (Algorithm 1's actor_learner unless the benchmark's);
-    replaced: started again by watch_engines, with new seeds."""
-    # A game whose engine dies is closed and started again, and the loop begins a new episode (the rollout in
-    # progress is dropped); any other error is recorded and stops the whole run.
-    torch.set_num_threads(1)
-    batch_scheduling()
-    seed = run.config["seed"] * 1000 + thread_id + 1000003 * run.config["resumes"]
-    if replaced:
-        seed += 7919 * run.restarts[task]
-    generator = torch.Generator().manual_seed(seed)
-    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
-        generator.set_state(run.rng_states[thread_id])
-    run.generators[thread_id] = generator
-    game = None
-    try:
-        game = run.games[thread_id] = start_game(run.make_env, task, seed, run.stop)
-        with run.lock:
-            run.ready += 1
-        while True:
-            try:
-                return (loop or actor_learner)(run, thread_id, task, game, generator)
-            except ENGINE_ERRORS as error:
-                with run.lock:                      # claim the restart, or see watch_engines' claim
-                    mine = run.games[thread_id] is game and not run.stop.is_set()
-                    if mine:
-                        run.games[thread_id] = None
-                        run.restarts[task] += 1
-                if not mine:                        # stopping (Ctrl-C reaches the engines too), or replaced
-                    return
-                close_quietly(game)
-                print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
-                      file=sys.stderr, flush=True)
-                game = run.games[thread_id] = start_game(run.make_env, task, seed + 7919 * run.restarts[task],
-                                                         run.stop)
-    except BaseException as error:                                    # noqa: BLE001 - reported by main
-        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
-        run.stop.set()
-    finally:
-        if game is not None:
-            close_quietly(game)
-
-
-def watch_engines(run, workers, loop, seen):
-    """Start afresh the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
-    thread -> (call, ticks in it)."""
-    # An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
-    # good (ViZDoom 1.3.2 raises nothing; results/robustness.md). Such a thread cannot be woken, so the watchdog
-    # kills the engine (if alive) and leaves the thread behind: with a new rollout slot in place of any it
-    # holds, and another thread in its place unless the run is stopping.
-    stopping = run.stop.is_set()
-    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
-    for thread_id, game in list(run.games.items()):
-        waiting = game is not None and game.asked > game.answered and workers[thread_id].is_alive()
-        call = (game, game.asked) if waiting else None
-        last, ticks = seen.get(thread_id, (None, 0))
-        ticks = ticks + 1 if call is not None and call == last else 0
-        seen[thread_id] = (call, ticks)
-        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
-            continue
-        task = run.threads[thread_id]
-        with run.lock:
-            if run.games[thread_id] is not game:      # its worker claimed it first, after an engine error
-                continue
-            run.games[thread_id] = None               # so the old thread leaves if it ever wakes
-            if not stopping:
-                run.restarts[task] += 1
-        print(f"thread {thread_id} ({task}): its engine has not answered for {limit} s; killing it"
-              + ("" if stopping else " and starting the thread again"), file=sys.stderr, flush=True)
-        if run.slots.forfeit(workers[thread_id].ident):
-            run.local.append(local_network(run.config["tasks"]))
-            run.slots.add(len(run.local) - 1)
-        game.kill()
-        if stopping:
-            del workers[thread_id]                    # nothing to wait for
-        else:
-            workers[thread_id] = start_worker(run, thread_id, task, loop, replaced=True)
+    with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
+        ctypes.CDLL(None).mallopt(-8, n)                 # -8 is M_ARENA_MAX
 
 
 def finite_gradient(run, thread_id, task, norm):
@@ -953,7 +834,7 @@ def finite_gradient(run, thread_id, task, norm):
     return False
 
 
-def new_run(config, make_env, resume_state=None, threads=None):
+def new_run(config, make_env, resume_state=None, threads=None, body=actor_learner):
     """Everything the workers share: weights, RMSProp, counters, locks, logs (Algorithm 1's globals)."""
     tasks = config["tasks"]
     torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
@@ -967,47 +848,142 @@ def new_run(config, make_env, resume_state=None, threads=None):
             optimizers[name].g.copy_(resume_state["rmsprop_g"][name])
         counters.update(resume_state["counters"])
         rng_states = resume_state.get("rng_states", {})
-    threads = threads or config["thread_tasks"]
-    n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads))
-    run = types.SimpleNamespace(
-        config=config, dir=config["run_dir"], make_env=make_env, shared=shared, optimizers=optimizers,
-        counters=counters, thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
+    run = new_workers(threads or config["thread_tasks"], body, make_env, config["seed"] * 1000 + 1000003 * config["resumes"],
+                  rng_states, CORES + ROLLOUT_SLOTS_OVER_CORES, tasks)
+    run.__dict__.update(
+        config=config, dir=config["run_dir"], shared=shared, optimizers=optimizers, counters=counters,
+        thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
         schedules=config.get("schedules") or schedules(config),     # kept in config by a resume with --steps
-        threads=threads, lock=threading.Lock(), stop=threading.Event(), errors=[], signal=None,
-        slots=RolloutSlots(n_slots), local=[local_network(tasks) for _ in range(n_slots)],
-        rng_states=rng_states, generators={}, games={}, ready=0,
         recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
-        bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(), restarts=collections.Counter(),
+        bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(),
         log_episode=lambda *a: None, started=time.time())
     run.finite_gradient = functools.partial(finite_gradient, run)
     return run
 
 
-def start_worker(run, thread_id, task, loop, replaced=False):
+# ---------------------------------------------------------------------------
+# Threads: one runner for training, evaluation and the benchmark, which watches and restarts them
+# ---------------------------------------------------------------------------
+def new_workers(threads, body, make_env, seed, rng_states=None, slots=0, tasks=()):
+    """What the thread runner needs: each thread's task and the loop it runs, body(run, thread_id, task, game,
+    generator), its game, seeds and faults, the stop; `slots` rollout slots, each with a copy theta' of `tasks`."""
+    slots = min(slots, len(threads))
+    return types.SimpleNamespace(
+        threads=threads, body=body, make_env=make_env, seed=seed, rng_states=rng_states or {}, tasks=tasks,
+        lock=threading.Lock(), stop=threading.Event(), errors=[], games={}, generators={}, ready=0,
+        restarts=collections.Counter(), replace=collections.deque(),
+        slots=RolloutSlots(slots), local=[local_network(tasks) for _ in range(slots)])
+
+
+def start_game(run, task, seed):
+    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
+    for attempt in range(1, MAX_GAME_STARTS + 1):
+        try:
+            return run.make_env(task, seed + attempt - 1)
+        except ENGINE_ERRORS as error:
+            if attempt == MAX_GAME_STARTS or run.stop.is_set():
+                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
+            time.sleep(0.5)
+
+
+def worker(run, thread_id, replaced=False):
+    """A worker thread: its game and RNG (new seeds if it replaces one), then run.body. An engine that dies ends
+    it, and the runner starts another in its place (replace); any other error is recorded and stops the run."""
+    task = run.threads[thread_id]
+    torch.set_num_threads(1)
+    batch_scheduling()
+    seed = run.seed + thread_id + (7919 * run.restarts[task] if replaced else 0)
+    generator = torch.Generator().manual_seed(seed)
+    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
+        generator.set_state(run.rng_states[thread_id])
+    run.generators[thread_id] = generator
+    game = None
+    try:
+        game = run.games[thread_id] = start_game(run, task, seed)
+        with run.lock:
+            run.ready += 1
+        run.body(run, thread_id, task, game, generator)
+    except ENGINE_ERRORS as error:                    # the rollout or episode in progress is dropped
+        if replace(run, thread_id, game):
+            print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+                  file=sys.stderr, flush=True)
+    except BaseException as error:                                    # noqa: BLE001 - reported by main
+        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
+        run.stop.set()
+    finally:
+        if game is not None:
+            game.close()
+
+
+def replace(run, thread_id, game):
+    """The one restart path: take `game` from its thread, once (its worker and the watchdog may both find its
+    engine gone), and unless the run is stopping queue a new worker in its place -> None if taken already,
+    else whether one is queued."""
+    with run.lock:
+        if run.games.get(thread_id) is not game:
+            return None
+        run.games[thread_id] = None                   # so the old thread leaves if it ever wakes
+        if run.stop.is_set():
+            return False
+        run.restarts[run.threads[thread_id]] += 1
+        run.replace.append(thread_id)
+        return True
+
+
+def watch_engines(run, workers, seen):
+    """Replace the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
+    thread -> (call, ticks in it)."""
+    # An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
+    # good (ViZDoom 1.3.2 raises nothing; results/robustness.md). Such a thread cannot be woken, so the watchdog
+    # kills the engine (if alive) and leaves the thread behind, with a new rollout slot in place of any it holds.
+    stopping = run.stop.is_set()
+    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
+    for thread_id, game in list(run.games.items()):
+        waiting = game is not None and game.asked > game.answered and thread_id in workers
+        call = (game, game.asked) if waiting and workers[thread_id].is_alive() else None
+        last, ticks = seen.get(thread_id, (None, 0))
+        ticks = ticks + 1 if call is not None and call == last else 0
+        seen[thread_id] = (call, ticks)
+        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
+            continue
+        restarted = replace(run, thread_id, game)
+        if restarted is None:                         # its worker took it first, after an engine error
+            continue
+        print(f"thread {thread_id} ({run.threads[thread_id]}): its engine has not answered for {limit} s; killing it"
+              + (" and starting the thread again" if restarted else ""), file=sys.stderr, flush=True)
+        if run.slots.forfeit(workers.pop(thread_id).ident):
+            run.local.append(local_network(run.tasks))
+            run.slots.add(len(run.local) - 1)
+        game.kill()
+
+
+def start_worker(run, thread_id, replaced=False):
     """A worker thread, started."""
-    thread = threading.Thread(target=worker, args=(run, thread_id, task, loop, replaced), daemon=True,
-                              name=f"worker-{thread_id}-{task}")
+    thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
+                              name=f"worker-{thread_id}-{run.threads[thread_id]}")
     thread.start()
     return thread
 
 
-def run_workers(run, on_tick=None, loop=None):
-    """Start one worker per thread, watch their engines and call on_tick every TICK_SECONDS, and return when
-    all have stopped (a thread left behind by watch_engines is not waited for)."""
+def run_workers(run, on_tick=None):
+    """Start a worker per thread, and until all have stopped: watch their engines, start a worker in place of each
+    one replaced, and call on_tick every TICK_SECONDS (a thread left behind by watch_engines is not waited for)."""
     limit_malloc_arenas()
-    workers = {i: start_worker(run, i, task, loop) for i, task in enumerate(run.threads)}
-    seen = {}
+    workers, seen = {i: start_worker(run, i) for i in range(len(run.threads))}, {}
     try:
-        while any(w.is_alive() for w in workers.values()):
+        while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement first
+            while run.replace:
+                thread_id = run.replace.popleft()
+                workers[thread_id] = start_worker(run, thread_id, replaced=True)
             time.sleep(TICK_SECONDS)
-            watch_engines(run, workers, loop, seen)
+            watch_engines(run, workers, seen)
             if on_tick:
                 on_tick()
     finally:
         run.stop.set()
         while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
             time.sleep(TICK_SECONDS)
-            watch_engines(run, workers, loop, seen)
+            watch_engines(run, workers, seen)
 
 
 def duration(seconds):
@@ -1047,8 +1023,8 @@ def resident_mb():
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
-def train(config, make_env=None, resume_state=None, quiet=False):
-    """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters."""
+def train(config, make_env=None, resume_state=None):
+    """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = new_run(config, make_env or training_games(config), resume_state)
     csv_path = os.path.join(run.dir, "episodes.csv")
     new_file = not os.path.exists(csv_path)
@@ -1067,16 +1043,6 @@ def train(config, make_env=None, resume_state=None, quiet=False):
             csv_file.flush()
             run.recent[task].append(reward)
 
-    def on_signal(signum, _frame):
-        if run.signal is not None:
-            if time.time() - run.signalled < SAME_SIGNAL_SECONDS:   # timeout(1) signals us, then our group
-                return
-            quit_at_once(signum, _frame)    # a second Ctrl-C: leave now; the last checkpoint is intact
-        run.signal, run.signalled = signum, time.time()
-        run.stop.set()
-        print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
-              f"(again to quit at once)", file=sys.stderr, flush=True)
-
     history = collections.deque([(started, run.counters["T"])], maxlen=ETA_WINDOW // STATUS_SECONDS + 1)
     clock = {"checkpoint": started}
 
@@ -1085,51 +1051,75 @@ def train(config, make_env=None, resume_state=None, quiet=False):
         if now - history[-1][0] >= STATUS_SECONDS:
             line, point = status_line(run, started, history)
             history.append(point)
-            if not quiet:
-                print(line, flush=True)
+            print(line, flush=True)
         if now - clock["checkpoint"] >= CHECKPOINT_SECONDS:
-            save_checkpoint(run)
             clock["checkpoint"] = now
+            try:
+                save_checkpoint(run)
+            except OSError as error:                  # the run goes on; the next timer tries again
+                print(f"msc_a3c.py: {error.strerror}", file=sys.stderr, flush=True)
 
     run.log_episode = log_episode
-    handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    start_counters = dict(run.counters)
+    start_T = run.counters["T"]
+    SIGNALS.run, SIGNALS.first, SIGNALS.written = run, None, False   # a stop signal now stops this run
     try:
         try:
             run_workers(run, on_tick)
         finally:
-            path = save_checkpoint(run)
             csv_file.close()
-        if not quiet:
-            line = status_line(run, started, [(started, start_counters["T"])])[0]
-            print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
-            print(f"checkpoint: {path}", flush=True)
-    finally:                                # a signal during the last lines is still a repeat, not a traceback
-        for s, h in handlers.items():
-            signal.signal(s, h)
+            path = save_checkpoint(run)
+            SIGNALS.written = True
+        line = status_line(run, started, [(started, start_T)])[0]
+        print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
+        print(f"checkpoint: {path}", flush=True)
+    finally:
+        SIGNALS.run = None
     if run.errors:
         raise RuntimeError("; ".join(run.errors))
     return dict(run.counters), run
 
 
 # ---------------------------------------------------------------------------
-# Checkpoints
+# Checkpoints and the run folder
 # ---------------------------------------------------------------------------
 def save_checkpoint(run):
-    """Model, RMSProp statistics, counters and RNG states, written to a temporary file and renamed."""
+    """Model, RMSProp statistics, counters and RNG states, written whole to a temporary file and renamed; an
+    OSError of one line if it cannot be written (the last good checkpoint is kept)."""
     with run.lock:
         counters = dict(run.counters)
     state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
              "params": {k: v.clone() for k, v in run.shared.items()},
              "rmsprop_g": {k: o.g.clone() for k, o in run.optimizers.items()},
              "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
+    buffer = io.BytesIO()                 # serialised first: a full disk then fails a plain write, with errno
+    torch.save(state, buffer)
     path = os.path.join(run.dir, "checkpoint.pt")
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(path + ".tmp", "wb") as f:
+            f.write(buffer.getbuffer())
+        os.replace(path + ".tmp", path)
+    except OSError as error:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".tmp")
+        raise OSError(error.errno, f"checkpoint not written in {run.dir}: {error.strerror}; "
+                                   f"the last good one is kept") from None
     return path
+
+
+def lock_run_folder(run_dir):
+    """An exclusive lock on the run folder while this process trains it (it dies with the process, however that
+    ends): a second trainer of the folder is refused with one line and exit status 3, before any game starts."""
+    handle = open(os.path.join(run_dir, "trainer.lock"), "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        fail(f"run folder {run_dir} is being trained by process {handle.read().strip() or '?'}; "
+             f"wait for it, or stop it first", status=3)
+    handle.truncate(0)
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
 
 
 def load_checkpoint(path):
@@ -1166,68 +1156,55 @@ def eval_games(episodes, threads, record):
     return 1 if record is not None else max(1, min(threads, episodes))
 
 
-def evaluate(state, episodes, seed, make_env=DoomTask, record=None, threads=1):
+def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
     """The checkpoint's target task played for `episodes` episodes on `threads` games at once, each episode with
     its own seed (any number of threads plays the same ones) -> number, seed, reward, length and measures of each."""
     # record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
     # saw (one thread).
-    config = state["config"]
-    task = config["target"]
+    task = state["config"]["target"]
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
-    results, queue, errors = [None] * episodes, collections.deque(range(episodes)), []
-    stop = threading.Event()
+    run = new_workers([task] * eval_games(episodes, threads, record), play_episodes, make_env or DoomTask, seed)
+    run.net, run.record, run.results, run.claims = local.net, record, [None] * episodes, {}
+    run.queue = collections.deque(range(episodes))
+    run_workers(run)
+    if run.errors:
+        raise RuntimeError("; ".join(run.errors))
+    return run.results
 
-    def player(thread_id):
-        env, generator, episode = None, torch.Generator(), None
-        frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
-        try:
-            env = start_game(make_env, task, seed, stop)      # each episode reseeds it (reset)
-            with torch.no_grad():
-                while not stop.is_set():
-                    try:
-                        episode = queue.popleft()             # each episode to one thread
-                    except IndexError:
-                        break
-                    own_seed = int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])  # game, sampling
-                    frames[0] = env.reset(own_seed)
-                    generator.manual_seed(own_seed)
-                    state_hc, total, length, done = zero_state(), 0.0, 0, False
-                    while not done and not stop.is_set():
-                        if record is not None and len(record) < RECORD_MAX_STEPS:
-                            record.append((env.screen, episode + 1, length, total, env.measures()))
-                        action, state_hc = local.net.act(torch.from_numpy(frames), state_hc, task, generator)
-                        reward, done, frame = env.step(action)
-                        total, length = total + reward, length + 1
-                        if not done:
-                            frames[0, :-1] = frames[0, 1:].copy()
-                            frames[0, -1] = frame
-                    results[episode] = {"episode": episode + 1, "seed": own_seed, "reward": total, "length": length,
-                                        **env.measures()}
-        except Exception as error:                            # noqa: BLE001 - reported by the main thread
-            where = f"game {thread_id}" + ("" if episode is None else f", episode {episode + 1}")
-            errors.append(f"{where}: {type(error).__name__}: {error}")
-            stop.set()
-        finally:
-            if env is not None:
-                close_quietly(env)
 
-    players = [threading.Thread(target=player, args=(i,), daemon=True, name=f"eval-{i}")
-               for i in range(eval_games(episodes, threads, record))]
-    try:
-        for p in players:
-            p.start()
-        while any(p.is_alive() for p in players):            # the main thread stays free for Ctrl-C
-            time.sleep(0.05)
-    finally:
-        stop.set()
-        for p in players:
-            if p.ident is not None:                           # started (a signal may come between starts)
-                p.join()
-    if errors:
-        raise RuntimeError("; ".join(errors))
-    return results
+def play_episodes(run, thread_id, task, game, generator):
+    """--eval's loop: the next episode (or again the one a replaced thread left unfinished), played from its own
+    seed, its outcome in run.results."""
+    torch.set_grad_enabled(False)                     # in this thread only: acting needs no gradients
+    frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
+    while not run.stop.is_set():
+        with run.lock:
+            if thread_id not in run.claims:
+                if not run.queue:
+                    return
+                run.claims[thread_id] = run.queue.popleft()
+            episode = run.claims[thread_id]
+        own_seed = int(np.random.SeedSequence([run.seed, episode]).generate_state(1)[0])  # game and sampling
+        frames[0] = game.reset(own_seed)
+        generator.manual_seed(own_seed)
+        state, total, length, done = zero_state(), 0.0, 0, False
+        if run.record is not None:                    # an episode played again is recorded once
+            run.record[:] = [r for r in run.record if r[1] != episode + 1]
+        while not done and not run.stop.is_set():
+            if run.record is not None and len(run.record) < RECORD_MAX_STEPS:
+                run.record.append((game.screen, episode + 1, length, total, game.measures()))
+            action, state = run.net.act(torch.from_numpy(frames), state, task, generator)
+            reward, done, frame = game.step(action)
+            total, length = total + reward, length + 1
+            if not done:
+                frames[0, :-1] = frames[0, 1:].copy()
+                frames[0, -1] = frame
+        if done:
+            run.results[episode] = {"episode": episode + 1, "seed": own_seed, "reward": total, "length": length,
+                                    **game.measures()}
+            del run.claims[thread_id]
 
 
 def episodes_path(out):
@@ -1333,12 +1310,15 @@ def episode_rows(run_dir):
     path, rows = os.path.join(run_dir, "episodes.csv"), []
     if not os.path.isfile(path) and not os.path.isfile(path + ".gz"):
         fail(f"{path} not found (nor {path}.gz); give run folders")
-    if os.path.isfile(path + ".gz"):
-        with gzip.open(path + ".gz", "rt", newline="") as f:
-            rows += list(csv.DictReader(f))
-    if os.path.isfile(path):
-        with open(path, newline="") as f:
-            rows += list(csv.DictReader(f))
+    try:
+        if os.path.isfile(path + ".gz"):
+            with gzip.open(path + ".gz", "rt", newline="") as f:
+                rows += list(csv.DictReader(f))
+        if os.path.isfile(path):
+            with open(path, newline="") as f:
+                rows += list(csv.DictReader(f))
+    except (OSError, EOFError, UnicodeDecodeError, csv.Error) as error:   # gzip's BadGzipFile is an OSError
+        fail(f"the episodes of {run_dir} cannot be read ({type(error).__name__}: {error})")
     return rows
 
 
@@ -1348,8 +1328,14 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     groups = {}
     for run_dir in run_dirs:
         rows = episode_rows(run_dir)
-        with open(os.path.join(run_dir, "config.json")) as f:
-            config = json.load(f)
+        try:
+            with open(os.path.join(run_dir, "config.json")) as f:
+                config = json.load(f)
+            missing = sorted({"target", "subtasks", "tasks", "seed"} - set(config))
+        except (OSError, ValueError) as error:        # json's errors are ValueErrors
+            fail(f"{run_dir}/config.json cannot be read ({type(error).__name__}: {error})")
+        if missing:
+            fail(f"{run_dir}/config.json is not a run's config: it lacks {', '.join(missing)}")
         name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
         if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
             name += ", map rewards"
@@ -1419,73 +1405,33 @@ def play(run, thread_id, task, game, generator, policy):
             frames[0], state = game.reset(), zero_state()
 
 
-def timed(timers, key, fn):
-    """fn, adding the time spent in it to timers[thread][key]: --benchmark's shares of each thread's time."""
-    def call(*args, **kwargs):
-        started = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            timers[threading.get_ident()][key] += time.perf_counter() - started
-    return call
-
-
-class TimedSlots(RolloutSlots):
-    """RolloutSlots that add the time spent waiting for a slot to timers[thread]["wait"]."""
-
-    def __init__(self, n, timers):
-        super().__init__(n)
-        self.timers = timers
-
-    def __enter__(self):
-        return timed(self.timers, "wait", super().__enter__)()
-
-
 def benchmark(config, seconds, make_env=None):
-    """Agent steps/s of env alone, env + forward, training with 1 thread and with all, and the shares of each
-    thread's time waiting for a rollout slot, in the game, in the RMSProp steps and the rest (forward, backward)."""
-    results, shares = {}, {}
+    """Agent steps/s of the games alone (random actions), of the games with the policy acting, of training with one
+    thread and with all; and the scaling of training from one thread to all."""
+    results = {}
     print(compiled_path(), flush=True)
-    games = make_env or training_games(config)
     phases = [("env", functools.partial(play, policy=False), config["thread_tasks"]),
               ("act", functools.partial(play, policy=True), config["thread_tasks"]),
               ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
     for name, loop, threads in phases:
-        timers = collections.defaultdict(lambda: collections.defaultdict(float))
-
-        def timed_game(task, seed):
-            game = games(task, seed)
-            game.step, game.reset = timed(timers, "env", game.step), timed(timers, "env", game.reset)
-            return game
-
-        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}), timed_game, threads=threads)
-        run.slots = TimedSlots(len(run.local), timers)
-        for optimizer in run.optimizers.values():
-            optimizer.step = timed(timers, "update", optimizer.step)
+        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
+                      make_env or training_games(config), threads=threads, body=loop)
         window = {}
 
         def on_tick():
-            now = time.time()
             if "start" not in window and run.ready >= len(threads):
                 time.sleep(1.0)                          # let every game settle before measuring
-                window.update(start=time.time(), T=run.counters["T"],
-                              timers={k: dict(t) for k, t in list(timers.items())})
-            elif "start" in window and now - window["start"] >= seconds:
-                window.update(end=now, T_end=run.counters["T"],
-                              timers_end={k: dict(t) for k, t in list(timers.items())})
+                window.update(start=time.time(), T=run.counters["T"])
+            elif "start" in window and time.time() - window["start"] >= seconds:
+                window.update(end=time.time(), T_end=run.counters["T"])
                 run.stop.set()
 
-        run_workers(run, on_tick, loop)
+        run_workers(run, on_tick)
         if run.errors:
             raise RuntimeError("; ".join(run.errors))
-        wall = window["end"] - window["start"]
-        results[name] = (window["T_end"] - window["T"]) / wall
-        spent = {k: np.mean([e.get(k, 0) - window["timers"].get(t, {}).get(k, 0)
-                             for t, e in window["timers_end"].items()]) / wall for k in ("wait", "env", "update")}
-        shares[name] = dict(spent, compute=1 - sum(spent.values()))
-        print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s {results[name] * FRAME_SKIP:8.0f} "
-              f"frames/s | per thread, share of wall time: " +
-              " ".join(f"{k} {v:.0%}" for k, v in shares[name].items()), flush=True)
+        results[name] = (window["T_end"] - window["T"]) / (window["end"] - window["start"])
+        print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s "
+              f"{results[name] * FRAME_SKIP:8.0f} frames/s", flush=True)
     scaling = results["train"] / (results["train1"] * CORES)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak:.0f} MB")
@@ -1681,12 +1627,6 @@ def resume_config(args):
         config["steps"] = args.steps
         config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
         config["schedules"] = continued(reached, state["counters"], schedules(config))
-    csv_path = os.path.join(args.resume, "episodes.csv")
-    if os.path.isfile(csv_path):
-        with open(csv_path, newline="") as f:
-            header = next(csv.reader(f), CSV_FIELDS)
-        if header != CSV_FIELDS:
-            fail(f"{csv_path} has the columns of an older msc_a3c.py ({','.join(header)}); start a new run")
     config["resumes"] = config.get("resumes", 0) + 1
     config["run_dir"] = args.resume
     return config, state
@@ -1696,7 +1636,7 @@ def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if argv is None:                          # the command line; a caller's own handlers are left alone
         for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, leave_cleanly)
+            signal.signal(s, on_signal)
     if args.plot:
         if not args.out:
             fail("--plot needs --out FILE.png")
@@ -1705,7 +1645,9 @@ def main(argv=None):
     eval_out = args.out or "evaluation.csv"
     if args.eval:                             # every input checked before the engines' folder is made
         states = evaluation_checkpoints(args.eval, eval_out)
-    elif args.resume:
+    elif args.resume:                         # locked first: a busy run is not read half-written
+        if os.path.isfile(os.path.join(args.resume, "checkpoint.pt")):
+            lock = lock_run_folder(args.resume)
         config, state = resume_config(args)
     else:
         config, state = make_config(args), None
@@ -1717,11 +1659,13 @@ def main(argv=None):
             os.makedirs(config["run_dir"])
         except OSError as error:
             fail(f"run folder {config['run_dir']} cannot be made ({error.strerror}); choose another --run-dir")
+        lock = lock_run_folder(config["run_dir"])
     try:
         make_engine_folder()
     except OSError as error:
-        if new_folder:
-            os.rmdir(config["run_dir"])           # made just now, and empty: bad input leaves nothing
+        if new_folder:                            # made just now, holding only the lock: bad input leaves nothing
+            os.remove(lock.name)
+            os.rmdir(config["run_dir"])
         fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
              f"there ({error.strerror}); run from a writable folder")
     global ENGINE_CLEANER
@@ -1749,15 +1693,12 @@ def main(argv=None):
     speed = STEPS_PER_CORE * min(CORES, config["threads"])
     print(f"steps: {total} in all tasks ({total * FRAME_SKIP} frames), {left} to go: roughly "
           f"{duration(left / speed)} at {speed} agent steps/s ({STEPS_PER_CORE} per core, as benchmarked)", flush=True)
-    if argv is None:                          # around the run (train has its own handler inside it): just quit
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, quit_at_once)
     try:
-        _, run = train(config, resume_state=state)
-    except RuntimeError as error:
-        print(f"msc_a3c.py: run stopped: {error}", file=sys.stderr, flush=True)
+        train(config, resume_state=state)
+    except (RuntimeError, OSError) as error:
+        print(f"msc_a3c.py: run stopped: {getattr(error, 'strerror', None) or error}", file=sys.stderr, flush=True)
         return 1
-    return 130 if run.signal == signal.SIGINT else (143 if run.signal == signal.SIGTERM else 0)
+    return 128 + SIGNALS.first if SIGNALS.first else 0
 
 
 if __name__ == "__main__":

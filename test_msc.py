@@ -29,6 +29,8 @@ import vizdoom
 
 import msc_a3c as msc
 
+pytestmark = pytest.mark.timeout(150)    # pytest-timeout: a deadlock fails its test instead of hanging the suite
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "scenarios"))
 import make_battle  # noqa: E402
@@ -378,7 +380,7 @@ def test_without_torchscript_the_plain_module_trains(tmp_path, monkeypatch):
         assert msc.compiled(msc.pool_screen) is msc.pool_screen
         assert msc.compiled_path().startswith("acting: eager")
         config = tiny_config(tmp_path, "--steps", "500")
-        counters, run = msc.train(config, make_env=CueEnv, quiet=True)
+        counters, run = msc.train(config, make_env=CueEnv)
         assert all(type(local.net) is msc.MasterSlaveNet for local in run.local) and counters["s"] > 500
     finally:
         monkeypatch.undo()
@@ -639,7 +641,7 @@ def perception_pieces(pieces):
 # ---------------------------------------------------------------------------
 def test_master_slave_run_learns_the_cue_task(tmp_path):
     config = tiny_config(tmp_path, "--steps", "6000")
-    counters, _ = msc.train(config, make_env=CueEnv, quiet=True)
+    counters, _ = msc.train(config, make_env=CueEnv)
     assert counters["c"] > 6000 and counters["s"] > 6000
     assert counters["T"] == counters["c"] + counters["s"]
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
@@ -666,11 +668,20 @@ def test_batch_scheduling_covers_the_worker_and_what_it_starts_not_the_main_thre
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
-def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path, monkeypatch):
+@pytest.fixture
+def signals_handled():
+    """Ctrl-C and SIGTERM handled in this process as main handles them on the command line (msc.on_signal)."""
+    before = {s: signal.signal(s, msc.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in before.items():
+        signal.signal(s, handler)
+
+
+def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path, monkeypatch, signals_handled):
     monkeypatch.setattr(msc, "CORES", 1)                          # 1 + 1 = 2 slots for 8 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
     config = tiny_config(tmp_path, "--threads", "8", "--steps", "2000")
-    counters, run = msc.train(config, make_env=CueEnv, quiet=True)
+    counters, run = msc.train(config, make_env=CueEnv)
     assert sorted(run.slots.free) == [0, 1] and counters["c"] > 2000 and counters["s"] > 2000
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
@@ -678,10 +689,18 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     assert per_thread.min() > 0 and per_thread.max() - per_thread.min() <= 3, per_thread
 
     config = tiny_config(tmp_path, "--threads", "8", "--steps", "1000000000", name="stopped")
-    threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT)).start()
-    started = time.time()
-    counters, run = msc.train(config, make_env=CueEnv, quiet=True)
-    assert run.signal == signal.SIGINT and time.time() - started < 10
+    sent, lock = [], threading.Lock()
+
+    class CtrlC(CueEnv):
+        def step(self, action):
+            with lock:                                   # once, from a worker: the run and its handler are in
+                if not sent and self.t == 5:
+                    sent.append(time.time())
+                    os.kill(os.getpid(), signal.SIGINT)
+            return super().step(action)
+
+    counters, run = msc.train(config, make_env=CtrlC)
+    assert msc.SIGNALS.first == signal.SIGINT and time.time() - sent[0] < 10
     assert msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))["counters"]["T"] == counters["T"]
 
 
@@ -743,7 +762,7 @@ def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_pa
 
 def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
     config = tiny_config(tmp_path)
-    msc.train(config, make_env=CueEnv, quiet=True)
+    msc.train(config, make_env=CueEnv)
     path = os.path.join(config["run_dir"], "checkpoint.pt")
     data = open(path, "rb").read()
     with open(path, "wb") as f:
@@ -767,7 +786,7 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
 
 def test_resume_refuses_other_tasks(tmp_path, capsys):
     config = tiny_config(tmp_path)
-    msc.train(config, make_env=CueEnv, quiet=True)
+    msc.train(config, make_env=CueEnv)
     with pytest.raises(SystemExit) as exit_:
         msc.main(["--resume", config["run_dir"], "--target", "cn"])
     assert exit_.value.code == 2 and "trains c+s" in capsys.readouterr().err
@@ -782,7 +801,7 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
     real_loss = msc.a3c_loss
     monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
-        msc.train(config, make_env=CueEnv, quiet=True)
+        msc.train(config, make_env=CueEnv)
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
     for name, flat in start.items():                              # nothing was applied
         assert torch.equal(state["params"][name], flat)
@@ -800,7 +819,7 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
         return CueEnv(task, seed)
 
     with pytest.raises(RuntimeError, match="the s game failed to start 5 times"):
-        msc.train(config, make_env=broken_engine, quiet=True)
+        msc.train(config, make_env=broken_engine)
     # the s thread that gave up tried five times; the other s thread stopped trying when the run stopped
     s_threads = sorted(n for name, n in starts.items() if name.endswith("-s"))
     assert len(s_threads) == 2 and s_threads[-1] == msc.MAX_GAME_STARTS and s_threads[0] >= 1, starts
@@ -809,7 +828,8 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["never wakes", "wakes when killed", "run stopping"])
-def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, monkeypatch, case):
+def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, monkeypatch, case,
+                                                                             signals_handled):
     """One s game's 50th step waits for its engine, holding the only rollout slot: for good (as when ViZDoom
     waits on a lock its killed engine held), until the engine is killed, or while the run is stopped."""
     monkeypatch.setattr(msc, "STALL_SECONDS", 60.0 if case == "run stopping" else 1.0)
@@ -845,12 +865,12 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
     unstick = threading.Timer(120, woken.set)                    # without a watchdog: fail, not hang
     unstick.start()
     started = time.time()
-    counters, run = msc.train(config, make_env=StallingEnv, quiet=True)
+    counters, run = msc.train(config, make_env=StallingEnv)
     unstick.cancel()
     stalled = games[[g.task for g in games].index("s")]
     assert stalled.killed and len(run.local) == 2                 # a new slot for the one it holds
     if case == "run stopping":
-        assert run.signal == signal.SIGINT and time.time() - started < 30            # not STALL_SECONDS
+        assert msc.SIGNALS.first == signal.SIGINT and time.time() - started < 30            # not STALL_SECONDS
         assert not run.restarts and [g.task for g in games].count("s") == 2
     else:
         assert run.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
@@ -864,7 +884,7 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
 
 def test_resume_continues_model_counters_and_log(tmp_path):
     config = tiny_config(tmp_path, "--steps", "400")
-    first, _ = msc.train(config, make_env=CueEnv, quiet=True)
+    first, _ = msc.train(config, make_env=CueEnv)
     path = os.path.join(config["run_dir"], "checkpoint.pt")
     saved = msc.load_checkpoint(path)
     rows_before = len(open(os.path.join(config["run_dir"], "episodes.csv")).readlines())
@@ -879,7 +899,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
         assert torch.equal(run.shared[name], saved["params"][name])
         assert torch.equal(run.optimizers[name].g, saved["rmsprop_g"][name])
     assert run.counters == saved["counters"] == first
-    second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state, quiet=True)
+    second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state)
     assert second["c"] > 800 and second["s"] > 800 and second["T"] > first["T"]
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         lines = f.readlines()
@@ -936,7 +956,7 @@ class OneStepEnv:
         pass
 
 
-def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeypatch):
+def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeypatch, signals_handled):
     args = ["--target", "c", "--subtasks", "none", "--threads", "1", "--steps", "400",
             "--lr-perception", "2e-3", "--lr-heads", "5e-3"]
     straight, stopped = [], []
@@ -949,7 +969,7 @@ def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeyp
         json.dump(config, f)
     counters, run = msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=150))
     T0 = counters["T"]
-    assert run.signal == signal.SIGINT and 150 <= T0 < 400, T0
+    assert msc.SIGNALS.first == signal.SIGINT and 150 <= T0 < 400, T0
     rates = []                                               # (network size, rate) of each RMSProp step
     real_step = msc.SharedRMSProp.step
     monkeypatch.setattr(msc.SharedRMSProp, "step", lambda self, d, lr: (rates.append((d.numel(), lr)),
@@ -1029,9 +1049,8 @@ def test_seed_band_averages_the_seeds_where_all_have_episodes():
 
 def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     config = tiny_config(tmp_path, "--steps", "300")
-    msc.train(config, make_env=CueEnv, quiet=True)
-    monkeypatch.setattr(msc, "DoomTask", CueEnv)
-    monkeypatch.setattr(msc.evaluate, "__defaults__", (CueEnv, None, 1))
+    msc.train(config, make_env=CueEnv)
+    monkeypatch.setattr(msc, "DoomTask", CueEnv)                    # evaluation's games
     ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
     out = tmp_path / "table.csv"
     assert msc.main(["--eval", ckpt, ckpt, "--episodes", "4", "--out", str(out)]) == 0
