@@ -11,6 +11,7 @@ import gzip
 import json
 import math
 import os
+import re
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")   # as msc_a3c.py: torch's own threads fight the workers on few cores
 import shutil
@@ -28,6 +29,8 @@ import torch.nn.functional as F
 import vizdoom
 
 import msc_a3c as msc
+
+BUILT_IN_TASKS = dict(msc.TASKS)
 
 pytestmark = pytest.mark.timeout(150)    # pytest-timeout: a deadlock fails its test instead of hanging the suite
 
@@ -117,7 +120,8 @@ def test_a3c_loss_gradient_matches_hand_computation():
     # d(-log pi_1 * A)/dz_j = (pi_j - [j == 1]) A ; dH/dz_j = -pi_j (log pi_j + H)
     expected = [(p[j] - (j == 1)) * advantage + 0.01 * p[j] * (math.log(p[j]) + H) for j in range(2)]
     assert np.allclose(logits.grad.numpy()[0], expected, atol=1e-6)
-    assert np.allclose(expected, [0.12294, -0.12294], atol=1e-5)
+    # by hand: H = 0.56233, dz_0 = 0.25 x 0.5 + 0.01 x 0.25 x (ln 0.25 + H) = 0.125 - 0.00206
+    assert np.allclose(logits.grad.numpy()[0], [0.12294, -0.12294], atol=1e-5)
     assert value.grad.item() == pytest.approx(1.5 - 2.0)        # eq. (4): d 0.5 (R - V)^2 / dV = V - R
 
 
@@ -707,70 +711,173 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
 # ---------------------------------------------------------------------------
 # Command line: bad input exits 2 with one line, before any work
 # ---------------------------------------------------------------------------
-@pytest.mark.parametrize("argv, words", [
-    (["--target", "duel"], "unknown target task 'duel'"),
-    (["--subtasks", "c,x"], "unknown subtask 'x'"),
-    (["--target", "c", "--subtasks", "c,s"], "cannot also be a subtask"),
-    (["--subtasks", "c,c"], "repeated"),
-    (["--threads", "3"], "fewer than the 4 tasks"),
-    (["--steps", "0"], "positive integer"),
-    (["--steps", "ten"], "positive integer"),
-    (["--lr-heads", "-1"], "positive number"),
-    (["--seed", "-1"], "integer >= 0"),
-    (["--eval", "no/such/checkpoint.pt"], "checkpoint not found"),
-    (["--resume", "no/such/run"], "checkpoint not found"),
-    (["--plot", "no/such/run", "--out", "x.png"], "not found"),
-    (["--eval", "a.pt", "--benchmark", "3"], "separate commands"),
-    (["--record", "x.webp"], "one checkpoint"),
-    (["--eval", "a.pt", "b.pt", "--record", "x.webp"], "one checkpoint"),
-    (["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
-    (["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"], "run folder /proc/x cannot be made"),
-    (["--target", "s", "--subtasks", "none", "--run-dir", "/dev/null/run"], "cannot be made (Not a directory)"),
-])
-def test_bad_input_exits_2_with_one_line(argv, words, capsys):
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """A tiny trained run (c with s, CueEnv), shared by the tests that only read it: its folder."""
+    config = tiny_config(tmp_path_factory.mktemp("small"))
+    msc.train(config, make_env=CueEnv)
+    return config["run_dir"]
+
+
+def copy_of(run_dir, tmp_path, name="copy"):
+    """A copy of a run folder, for a test that resumes, locks or damages it."""
+    return str(shutil.copytree(run_dir, tmp_path / name))
+
+
+def checkpoint_with(small_run, path, config=None, params=None):
+    """The small run's checkpoint with its config and params changed (merged), saved at `path` -> path."""
+    state = torch.load(os.path.join(small_run, "checkpoint.pt"), weights_only=True)
+    state["config"].update(config or {})
+    state["params"].update(params or {})
+    torch.save(state, path)
+    return str(path)
+
+
+def plot_folder(path, config, rows):
+    """A run folder for --plot: its config.json and an episodes.csv of (task, T_i, reward) rows -> its path."""
+    path.mkdir()
+    (path / "config.json").write_text(json.dumps(config))
+    with open(path / "episodes.csv", "w") as f:
+        f.write(",".join(msc.CSV_FIELDS) + "\n")
+        for task, T_i, reward in rows:
+            f.write(f"0,{task},0,{T_i},{T_i},{reward},8,,,,\n")
+    return str(path)
+
+
+def two_definitions(tmp_path):
+    """Two checkpoints that define task 'mine' (Shoot's cfg) with different reward scales."""
+    shoot = os.path.join(HERE, "scenarios", "s.cfg")
+    paths = []
+    for scale in (0.01, 0.02):
+        definition = msc.define_task("mine", shoot, scale)
+        del msc.TASKS["mine"]
+        config = {"target": "mine", "tasks": ["mine"], "task_defs": {"mine": definition}}
+        torch.save({"config": config, "params": {"perception": torch.zeros(1), "mine": torch.zeros(1)}},
+                   tmp_path / f"mine{scale}.pt")
+        paths.append(str(tmp_path / f"mine{scale}.pt"))
+    return paths
+
+
+S_CONFIG = {"target": "s", "subtasks": [], "tasks": ["s"], "seed": 1}
+BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and monkeypatch; the words said)
+    "unknown target": (lambda d, r, m: ["--target", "duel"], "unknown target task 'duel'"),
+    "unknown subtask": (lambda d, r, m: ["--subtasks", "c,x"], "unknown subtask 'x'"),
+    "target as subtask": (lambda d, r, m: ["--target", "c", "--subtasks", "c,s"], "cannot also be a subtask"),
+    "repeated subtask": (lambda d, r, m: ["--subtasks", "c,c"], "repeated"),
+    "too few threads": (lambda d, r, m: ["--threads", "3"], "fewer than the 4 tasks"),
+    "too few threads, 3 tasks": (lambda d, r, m: ["--target", "cn", "--subtasks", "battle,s", "--threads", "2"],
+                                 "fewer than the 3 tasks"),
+    "steps 0": (lambda d, r, m: ["--steps", "0"], "positive integer"),
+    "steps text": (lambda d, r, m: ["--steps", "ten"], "positive integer"),
+    "negative rate": (lambda d, r, m: ["--lr-heads", "-1"], "positive number"),
+    "negative seed": (lambda d, r, m: ["--seed", "-1"], "integer >= 0"),
+    "no checkpoint": (lambda d, r, m: ["--eval", "no/such/checkpoint.pt"], "checkpoint not found"),
+    "no run to resume": (lambda d, r, m: ["--resume", "no/such/run"], "checkpoint not found"),
+    "two commands": (lambda d, r, m: ["--eval", "a.pt", "--benchmark", "3"], "separate commands"),
+    "record without eval": (lambda d, r, m: ["--record", "x.webp"], "one checkpoint"),
+    "record of two": (lambda d, r, m: ["--eval", "a.pt", "b.pt", "--record", "x.webp"], "one checkpoint"),
+    "record not webp": (lambda d, r, m: ["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
+    "run folder in /proc": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"],
+                            "run folder /proc/x cannot be made"),
+    "run folder under a file": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", "/dev/null/run"],
+                                "cannot be made (Not a directory)"),
+    "task with eval": (lambda d, r, m: ["--task", "d=x.cfg", "--eval", "x.pt"], "runs' own definitions"),
+    "task named twice": (lambda d, r, m: ["--task", f"d={HERE}/scenarios/s.cfg", "--task", f"d={HERE}/scenarios/s.cfg",
+                                          "--target", "d"], "another --task"),
+    "checkpoint lacks a head": (lambda d, r, m: ["--eval", checkpoint_with(r, d / "x.pt", config={"tasks": ["c", "s", "cn"]})],
+                                "(ValueError: it lacks ['cn'])"),
+    "task neither built in nor defined": (lambda d, r, m: ["--eval", checkpoint_with(
+        r, d / "x.pt", config={"tasks": ["c", "zz"]}, params={"zz": torch.zeros(1)})], "tasks ['zz'] are neither built in"),
+    "task defined twice": (lambda d, r, m: ["--eval", *two_definitions(d)], "task 'mine' is defined twice, differently"),
+    "different targets": (lambda d, r, m: ["--eval", os.path.join(r, "checkpoint.pt"),
+                                           checkpoint_with(r, d / "x.pt", config={"target": "s"})],
+                          "--eval checkpoints play different targets (c, s)"),
+    "eval table exists": (lambda d, r, m: ["--eval", os.path.join(r, "checkpoint.pt"), "--out", str(r) + "/config.json"],
+                          "config.json exists; choose another --out for the evaluation table"),
+    "plot without out": (lambda d, r, m: ["--plot", r], "--plot needs --out FILE.png"),
+    "plot of no folder": (lambda d, r, m: ["--plot", "no/such/run", "--out", "x.png"], "not found"),
+    "plot out exists": (lambda d, r, m: ["--plot", r, "--out", os.path.join(r, "config.json")],
+                        "config.json exists; choose another --out for the plot"),
+    "plot of no episodes": (lambda d, r, m: ["--plot", plot_folder(d / "empty", S_CONFIG, []), "--out", "x.png"],
+                            "no finished episodes in those runs to plot"),
+    "plot seeds apart": (lambda d, r, m: ["--plot", plot_folder(d / "a", S_CONFIG, [("s", 10, 1), ("s", 20, 2)]),
+                                          plot_folder(d / "b", dict(S_CONFIG, seed=2), [("s", 30, 1), ("s", 40, 2)]),
+                                          "--out", "x.png"], "do not overlap; plot those seeds apart"),
+    "plot of a corrupt episodes.csv.gz": (lambda d, r, m: ["--plot", corrupt_gzip(copy_of(r, d)), "--out", "x.png"],
+                                          "cannot be read (EOFError: Compressed file ended"),
+    "plot of a config without keys": (lambda d, r, m: ["--plot", plot_folder(d / "nokeys", {"seed": 1}, []),
+                                                       "--out", "x.png"], "is not a run's config: it lacks subtasks, target, tasks"),
+    "built-in task whose cfg is broken": (lambda d, r, m: m.setitem(msc.TASKS, "s", dict(msc.TASKS["s"], broken="no cfg"))
+                                          or ["--target", "s", "--subtasks", "none"], "task 's': no cfg"),
+    "battle.wad not built": (lambda d, r, m: m.setitem(msc.TASKS, "battle", dict(msc.TASKS["battle"], wad=str(d / "no.wad")))
+                             or ["--subtasks", "none"], "needs scenarios/battle.wad, which is not built"),
+    "task on resume": (lambda d, r, m: ["--resume", copy_of(r, d), "--task", f"d={HERE}/scenarios/s.cfg"],
+                       "--task cannot be given with --resume"),
+    "threads on resume": (lambda d, r, m: ["--resume", copy_of(r, d), "--threads", "3"],
+                          "--threads cannot change on --resume"),
+    "other tasks on resume": (lambda d, r, m: ["--resume", copy_of(r, d), "--target", "cn"],
+                              "trains c+s; --resume continues it with the same tasks"),
+}
+
+
+def corrupt_gzip(run_dir):
+    """Its episodes.csv replaced by an episodes.csv.gz cut short -> the folder."""
+    data = gzip.compress(open(os.path.join(run_dir, "episodes.csv"), "rb").read())
+    os.remove(os.path.join(run_dir, "episodes.csv"))
+    with open(os.path.join(run_dir, "episodes.csv.gz"), "wb") as f:
+        f.write(data[:len(data) // 2])
+    return str(run_dir)
+
+
+@pytest.mark.parametrize("case", BAD_INPUT)
+def test_bad_input_exits_2_with_one_line_before_any_work(case, tmp_path, small_run, monkeypatch, capsys):
+    monkeypatch.setattr(msc, "TASKS", dict(msc.TASKS))          # what a case defines or breaks is undone
+    make, words = BAD_INPUT[case]
+    argv = make(tmp_path, small_run, monkeypatch)
+    monkeypatch.chdir(tmp_path)
+    before = sorted(os.listdir(tmp_path))
     with pytest.raises(SystemExit) as exit_:
         msc.main(argv)
-    assert exit_.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and words in err, err
+    assert exit_.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("msc_a3c.py: error: "), err
+    assert words in err, err
+    assert sorted(os.listdir(tmp_path)) == before and not engine_pids(os.getpid())   # not even ./_vizdoom/
 
 
-def test_bad_input_real_process_and_existing_run_dir_untouched(tmp_path):
+def test_bad_input_of_a_real_process_leaves_an_existing_run_dir_untouched(tmp_path):
     run_dir = tmp_path / "mine"
     run_dir.mkdir()
     (run_dir / "notes.txt").write_text("keep me")
     result = cli("--target", "cn", "--subtasks", "c", "--run-dir", str(run_dir))
-    assert result.returncode == 2
-    assert result.stderr.strip().startswith("msc_a3c.py: error: run folder") and len(result.stderr.splitlines()) == 1
+    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1
+    assert result.stderr.startswith(f"msc_a3c.py: error: run folder {run_dir} exists; choose another --run-dir")
     assert os.listdir(run_dir) == ["notes.txt"] and (run_dir / "notes.txt").read_text() == "keep me"
-    result = cli("--target", "cn", "--subtasks", "battle,s", "--threads", "2")
-    assert result.returncode == 2 and "fewer than the 3 tasks" in result.stderr
-    # bad input leaves no file behind, not even the engines' folder of the working folder
-    for argv in (["--target", "nope"], ["--eval", str(tmp_path / "missing.pt")], ["--resume", str(tmp_path / "gone")]):
-        result = cli(*argv, cwd=tmp_path)
-        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
-        assert sorted(os.listdir(tmp_path)) == ["mine"], argv
 
 
-def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_path):
+def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_path, monkeypatch, capsys):
     (tmp_path / "_vizdoom").write_text("a file where ViZDoom wants its folder")
-    result = cli("--target", "c", "--subtasks", "none", "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
-    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
-    assert "./_vizdoom/" in result.stderr and "File exists" in result.stderr
-    assert not (tmp_path / "run").exists()
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        msc.main(["--target", "c", "--subtasks", "none", "--run-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+    assert "./_vizdoom/" in err and "File exists" in err
+    assert sorted(os.listdir(tmp_path)) == ["_vizdoom"]          # the run folder made, locked and removed
 
 
-def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
-    config = tiny_config(tmp_path)
-    msc.train(config, make_env=CueEnv)
-    path = os.path.join(config["run_dir"], "checkpoint.pt")
+def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, small_run, capsys):
+    run_dir = copy_of(small_run, tmp_path)
+    path = os.path.join(run_dir, "checkpoint.pt")
     data = open(path, "rb").read()
     with open(path, "wb") as f:
         f.write(data[: len(data) // 2])
-    for argv in (["--eval", path], ["--resume", config["run_dir"]]):
+    for argv in (["--eval", path], ["--resume", run_dir]):
         with pytest.raises(SystemExit) as exit_:
             msc.main(argv)
-        assert exit_.value.code == 2 and "not a readable msc_a3c checkpoint" in capsys.readouterr().err
+        err = capsys.readouterr().err.strip()
+        assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+        assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {path} (RuntimeError: torch "
+                              f"cannot read it: PytorchStreamReader failed"), err
     assert open(path, "rb").read() == data[: len(data) // 2]     # left as it was
     # a file that is no checkpoint: one line, without torch's advice to load it unsafely (weights_only=False)
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
@@ -780,16 +887,25 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, capsys):
             msc.main(["--eval", str(tmp_path / name)])
         err = capsys.readouterr().err.strip()
         assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "weights_only" not in err, err
-        assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} (")
-        assert "torch cannot read it" in err
+        assert err == (f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} "
+                       f"(UnpicklingError: torch cannot read it as tensors and plain data)"), err
 
 
-def test_resume_refuses_other_tasks(tmp_path, capsys):
-    config = tiny_config(tmp_path)
-    msc.train(config, make_env=CueEnv)
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(["--resume", config["run_dir"], "--target", "cn"])
-    assert exit_.value.code == 2 and "trains c+s" in capsys.readouterr().err
+def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_path, small_run, monkeypatch, capsys):
+    class Broken(CueEnv):
+        def step(self, action):
+            raise ValueError("a bug in the game")
+
+    monkeypatch.setattr(msc, "training_games", lambda config: Broken)
+    assert msc.main(["--resume", copy_of(small_run, tmp_path), "--steps", "400"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("msc_a3c.py: run stopped: thread ") and err[-1].endswith(": ValueError: a bug in the game")
+    monkeypatch.setattr(msc, "DoomTask", Broken)                 # evaluation's games
+    assert msc.main(["--eval", os.path.join(small_run, "checkpoint.pt"), "--threads", "1",
+                     "--out", str(tmp_path / "t.csv")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["msc_a3c.py: evaluation stopped: thread 0 (c): ValueError: a bug in the game"], err
+    assert not (tmp_path / "t.csv").exists()
 
 
 # ---------------------------------------------------------------------------
@@ -1047,9 +1163,8 @@ def test_seed_band_averages_the_seeds_where_all_have_episodes():
         msc.seed_band([a[:2], b[2:]], smooth=1, points=3)
 
 
-def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
-    config = tiny_config(tmp_path, "--steps", "300")
-    msc.train(config, make_env=CueEnv)
+def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, capsys):
+    config = {"run_dir": copy_of(small_run, tmp_path)}
     monkeypatch.setattr(msc, "DoomTask", CueEnv)                    # evaluation's games
     ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
     out = tmp_path / "table.csv"
@@ -1067,8 +1182,10 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
         rewards = [float(e["reward"]) for e in episodes if e["checkpoint"] == row["checkpoint"]][:4]
         assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
     assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
-    with pytest.raises(SystemExit):                                # never overwrites a table
+    table = out.read_bytes()
+    with pytest.raises(SystemExit) as exit_:                       # never overwrites a table
         msc.main(["--eval", ckpt, "--out", str(out)])
+    assert exit_.value.code == 2 and f"{out} exists" in capsys.readouterr().err and out.read_bytes() == table
     # stopped while writing the table: no half table that reads as a finished evaluation
     class StoppedWriter(csv.DictWriter):
         def writerows(self, rows):
@@ -1081,8 +1198,9 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "stopped.csv").exists()
     assert len(list(csv.DictReader(open(tmp_path / "stopped.episodes.csv")))) == 2
     os.remove(out)                                                 # nor the episodes beside it
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exit_:
         msc.main(["--eval", ckpt, "--out", str(out)])
+    assert exit_.value.code == 2 and f"{tmp_path / 'table.episodes.csv'} exists" in capsys.readouterr().err
     png = tmp_path / "curves.png"
     assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
@@ -1123,7 +1241,7 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     assert "checkpoint:" in result.stdout
     config = json.load(open(run_dir / "config.json"))
     assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
-    assert all(1e-4 <= lr <= 1e-2 for lr in [config["lr_perception"], *config["lr_heads"].values()])
+    assert config["lr_perception"] == 1e-3 and set(config["lr_heads"].values()) == {1e-2}   # the fixed defaults
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert all(state["counters"][t] > 2700 for t in config["tasks"])
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
@@ -1146,7 +1264,22 @@ def stock_task(folder, name="defend_the_center"):
     return folder / f"{name}.cfg", len(buttons)
 
 
-def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(tmp_path):
+def afresh(monkeypatch, *argv):
+    """msc.main(argv) in this process as in a new one: with the built-in tasks only."""
+    monkeypatch.setattr(msc, "TASKS", dict(BUILT_IN_TASKS))
+    return msc.main([str(a) for a in argv])
+
+
+def refused(monkeypatch, capsys, *argv):
+    """What afresh(argv) says: one line, exit status 2."""
+    with pytest.raises(SystemExit) as exit_:
+        afresh(monkeypatch, *argv)
+    err = capsys.readouterr().err.strip()
+    assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(tmp_path, monkeypatch, capsys):
     cfg, n_buttons = stock_task(tmp_path)
     assert n_buttons == 3                                   # TURN_LEFT TURN_RIGHT ATTACK
     run = tmp_path / "dtc+s"
@@ -1160,32 +1293,30 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
     assert state["params"]["dtc"].numel() == (msc.LSTM_SIZE + 1) * (n_buttons + 1)   # policy rows and the value
     rows = [r for r in csv.DictReader(open(run / "episodes.csv")) if r["task"] == "dtc"]
     assert rows and all(r["kills"] != "" and r["items"] != "" and r["health"] != "" for r in rows)
+    monkeypatch.chdir(tmp_path)
     # the reverse: a built-in master, the defined task as its slave
-    result = cli("--task", f"dtc={cfg}", "--target", "s", "--subtasks", "dtc", "--threads", "2", "--steps", "300",
-                 "--run-dir", str(tmp_path / "s+dtc"), cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
+    assert afresh(monkeypatch, "--task", f"dtc={cfg}", "--target", "s", "--subtasks", "dtc", "--threads", "2",
+                  "--steps", "300", "--run-dir", tmp_path / "s+dtc") == 0
+    assert torch.load(tmp_path / "s+dtc" / "checkpoint.pt", weights_only=True)["counters"]["dtc"] > 300
     # evaluation and resume without --task: the run's definition is used
-    result = cli("--eval", str(run / "checkpoint.pt"), "--episodes", "2", "--out", str(tmp_path / "t.csv"),
-                 cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert "Frag" in result.stdout and "dtc+s" in result.stdout
-    result = cli("--plot", str(run), "--out", str(tmp_path / "curves.png"), cwd=tmp_path)
-    assert result.returncode == 0 and (tmp_path / "curves.png").stat().st_size > 0, result.stderr
+    capsys.readouterr()
+    assert afresh(monkeypatch, "--eval", run / "checkpoint.pt", "--episodes", "2", "--out", tmp_path / "t.csv") == 0
+    printed = capsys.readouterr().out
+    assert "Frag" in printed and "dtc+s" in printed
+    assert afresh(monkeypatch, "--plot", run, "--out", tmp_path / "curves.png") == 0
+    assert (tmp_path / "curves.png").stat().st_size > 0
     T = state["counters"]["T"]
-    result = cli("--resume", str(run), "--steps", "800", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
+    assert afresh(monkeypatch, "--resume", run, "--steps", "800") == 0
     assert torch.load(run / "checkpoint.pt", weights_only=True)["counters"]["T"] > T
     # a cfg that changed since, or that moved: one line and exit 2, the checkpoint untouched
     before = (run / "checkpoint.pt").read_bytes()
     with open(cfg, "a") as f:
         f.write("living_reward = 1\n")
-    for argv, words in ([["--resume", str(run)], "changed since the run"],
-                        [["--eval", str(run / "checkpoint.pt"), "--out", str(tmp_path / "u.csv")], "changed since"]):
-        result = cli(*argv, cwd=tmp_path)
-        assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1 and words in result.stderr
+    assert "changed since the run defined task 'dtc'" in refused(monkeypatch, capsys, "--resume", run)
+    assert "changed since the run defined task 'dtc'" in refused(monkeypatch, capsys, "--eval", run / "checkpoint.pt",
+                                                                  "--out", tmp_path / "u.csv")
     os.rename(cfg, tmp_path / "moved.cfg")
-    result = cli("--eval", str(run / "checkpoint.pt"), "--out", str(tmp_path / "v.csv"), cwd=tmp_path)
-    assert result.returncode == 2 and "not found" in result.stderr, result.stderr
+    assert f"{cfg} not found" in refused(monkeypatch, capsys, "--eval", run / "checkpoint.pt", "--out", tmp_path / "v.csv")
     assert (run / "checkpoint.pt").read_bytes() == before
 
 
@@ -1205,25 +1336,19 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
     (lambda d: f"dtc={d / 'nomap.cfg'}", "names no map that exists"),
     (lambda d: f"dtc={d / 'nobuttons.cfg'}", "no available_buttons"),
 ])
-def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, make, words):
+def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, make, words, monkeypatch, capsys):
+    monkeypatch.setattr(msc, "TASKS", dict(msc.TASKS))
     stock_task(tmp_path)
     (tmp_path / "garbage.cfg").write_text("doom_scenario_path = defend_the_center.wad\nthis is = not { a key\n")
     (tmp_path / "nomap.cfg").write_text("doom_scenario_path = nowhere.wad\navailable_buttons = { ATTACK }\n")
     (tmp_path / "nobuttons.cfg").write_text("doom_scenario_path = defend_the_center.wad\n")
-    result = cli("--task", make(tmp_path), "--target", "dtc", "--subtasks", "none", "--threads", "1",
-                 "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
-    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
-    assert words in result.stderr, result.stderr
-    assert not (tmp_path / "run").exists() and not engine_pids(os.getpid())
-
-
-def test_two_tasks_of_one_name_and_task_with_eval_are_refused(tmp_path):
-    cfg, _ = stock_task(tmp_path)
-    result = cli("--task", f"d={cfg}", "--task", f"d={cfg}", "--target", "d", "--run-dir", str(tmp_path / "r"),
-                 cwd=tmp_path)
-    assert result.returncode == 2 and "another --task" in result.stderr
-    result = cli("--task", f"d={cfg}", "--eval", "x.pt", cwd=tmp_path)
-    assert result.returncode == 2 and "runs' own definitions" in result.stderr
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        msc.main(["--task", make(tmp_path), "--target", "dtc", "--subtasks", "none", "--threads", "1",
+                  "--run-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert exit_.value.code == 2 and len(err.splitlines()) == 1 and words in err, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "_vizdoom").exists() and not engine_pids(os.getpid())
 
 
 def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
@@ -1239,30 +1364,33 @@ def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
     assert [(r["reward"], r["length"]) for r in other] != [(r["reward"], r["length"]) for r in one]
 
 
-def test_eval_records_the_episode_it_plays(tmp_path):
-    run_dir = tmp_path / "s"
-    assert cli("--target", "s", "--subtasks", "none", "--threads", "1", "--steps", "30",
-               "--run-dir", str(run_dir)).returncode == 0
-    movie, table = tmp_path / "s.webp", tmp_path / "s.csv"
-    result = cli("--eval", str(run_dir / "checkpoint.pt"), "--episodes", "1", "--seed", "4",
-                 "--record", str(movie), "--out", str(table))
-    assert result.returncode == 0, result.stderr
+def test_eval_records_the_episode_it_plays(tmp_path, monkeypatch, capsys):
+    run_dir, movie, table = tmp_path / "s", tmp_path / "s.webp", tmp_path / "s.csv"
+    assert afresh(monkeypatch, "--target", "s", "--subtasks", "none", "--threads", "1", "--steps", "30",
+                  "--run-dir", run_dir) == 0
+    assert afresh(monkeypatch, "--eval", run_dir / "checkpoint.pt", "--episodes", "1", "--seed", "4",
+                  "--record", movie, "--out", table) == 0
     from PIL import Image
     length = float(next(csv.DictReader(open(table)))["length_mean"])
     with Image.open(movie) as image:
         assert image.format == "WEBP" and image.size == (160, 120 + msc.RECORD_CAPTION)
         assert image.n_frames == length and 1 <= length <= 2100 // msc.FRAME_SKIP
         first = np.asarray(image.convert("L"))[:120].astype(float)
-    game = msc.DoomTask("s", 4)                # the same seed plays the same first screen
-    game.reset()
-    assert np.abs(first - game.screen).mean() < 8    # lossy WebP, but the same picture
+    # the first screen of the episode played (evaluation seed 4, episode 0), not of another episode's seed
+    game, errors = msc.DoomTask("s", 0), []
+    for episode in range(4):
+        game.reset(int(np.random.SeedSequence([4, episode]).generate_state(1)[0]))
+        errors.append(np.abs(first - game.screen).mean())
     game.close()
-    again = cli("--eval", str(run_dir / "checkpoint.pt"), "--record", str(movie), "--out", str(tmp_path / "x.csv"))
-    assert again.returncode == 2 and "exists" in again.stderr and not (tmp_path / "x.csv").exists()
+    assert errors[0] < 8 and errors[0] == min(errors), errors     # lossy WebP, but that very picture
+    capsys.readouterr()
+    assert "exists" in refused(monkeypatch, capsys, "--eval", run_dir / "checkpoint.pt", "--record", movie,
+                               "--out", tmp_path / "x.csv")
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_benchmark_prints_a_parseable_line():
-    result = cli("--benchmark", "2", "--target", "s", "--subtasks", "c", "--threads", "2")
+    result = cli("--benchmark", "1", "--target", "s", "--subtasks", "c", "--threads", "2")
     assert result.returncode == 0, result.stderr
     last = result.stdout.strip().splitlines()[-1]
     assert last.startswith("benchmark: env=") and "steps/s scaling=" in last
@@ -1294,22 +1422,50 @@ def surviving(pids, wait=3.0):
     return [p for p in pids if running(p)]
 
 
-def start_training(run_dir, threads="2", steps="1000000", stall=None):
-    """The command line training s with c; stall: its STALL_SECONDS, if not the default."""
+def wait_for(condition, seconds=60, what="it"):
+    """Poll `condition` until it holds; fail the test, naming `what`, if it does not within `seconds`."""
+    deadline = time.time() + seconds
+    while not condition():
+        assert time.time() < deadline, f"waited {seconds} s for {what}"
+        time.sleep(0.1)
+
+
+def episodes_logged(run_dir):
+    """The number of episode rows in a run folder's episodes.csv (0 before it exists)."""
+    with contextlib.suppress(OSError), open(run_dir / "episodes.csv") as f:
+        return sum(1 for _ in f) - 1
+    return 0
+
+
+def start_training(run_dir, threads="2", steps="1000000", patch=""):
+    """The command line training s with c in its own process group (as in a terminal), returned once its engines
+    are up and its first episode is logged; patch: statements run on msc_a3c before main (its settings, say)."""
     argv = [os.path.join(HERE, "msc_a3c.py"), "--target", "s", "--subtasks", "c", "--threads", threads,
             "--steps", steps, "--run-dir", str(run_dir)]
-    if stall is not None:
-        argv = ["-c", f"import sys; sys.path.insert(0, {HERE!r}); import msc_a3c; msc_a3c.STALL_SECONDS = {stall}; "
+    if patch:
+        argv = ["-c", f"import sys; sys.path.insert(0, {HERE!r}); import msc_a3c; {patch}; "
                 "sys.argv = sys.argv[1:]; sys.exit(msc_a3c.main())", *argv]
     proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=HERE, start_new_session=True)   # its own process group, as in a terminal
-    deadline = time.time() + 60
-    while time.time() < deadline and not (run_dir / "episodes.csv").exists():
-        time.sleep(0.2)
-    while time.time() < deadline and len(engine_pids(proc.pid)) < int(threads):
-        time.sleep(0.2)
-    time.sleep(2)
+                            cwd=HERE, start_new_session=True)
+    wait_for(lambda: len(engine_pids(proc.pid)) == int(threads) and episodes_logged(run_dir) > 0,
+             what="the trainer's engines and first episode")
     return proc
+
+
+def lines_until(stream, words, seconds=60):
+    """The lines read from `stream` up to and including the first that holds `words` (a test fails without it)."""
+    lines, found = [], threading.Event()
+
+    def read():
+        for line in stream:
+            lines.append(line)
+            if words in line:
+                found.set()
+                return
+
+    threading.Thread(target=read, daemon=True).start()
+    assert found.wait(seconds), f"no line with {words!r} in {seconds} s: {''.join(lines)}"
+    return lines
 
 
 @pytest.mark.parametrize("sig, group", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True),
@@ -1318,7 +1474,6 @@ def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
     run_dir = tmp_path / "sig"
     proc = start_training(run_dir)
     engines = engine_pids(proc.pid)
-    assert len(engines) == 2
     sent = time.time()
     if group == "timeout":                     # timeout(1): the trainer, then its whole group; the second
         os.kill(proc.pid, sig)                 # may land after the first was handled, and is no second Ctrl-C
@@ -1341,29 +1496,28 @@ def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
 @pytest.mark.parametrize("when", ["while stopping", "after the checkpoint"])
 def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     run_dir = tmp_path / "twice"
-    proc = start_training(run_dir, threads="3")
-    time.sleep(1)
+    # while stopping: the last checkpoint takes 5 s to write, so that the second Ctrl-C lands before it is
+    patch = "" if when == "after the checkpoint" else (
+        "import time; save = msc_a3c.save_checkpoint; "
+        "msc_a3c.save_checkpoint = lambda run: (time.sleep(5), save(run))[1]")
+    proc = start_training(run_dir, threads="3", patch=patch)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
-    guard = threading.Timer(60, proc.kill)                       # a trainer that never ends: fail, not hang
-    guard.start()
-    if when == "while stopping":                                 # may also land after the stop ended
-        time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)
-    else:                                                        # the trainer is down to its exit
-        line = "-"
-        while line and not line.startswith("checkpoint:"):
-            line = proc.stdout.readline()
-        assert line.startswith("checkpoint:") and (run_dir / "checkpoint.pt").exists()
+    if when == "while stopping":
+        lines_until(proc.stderr, "stopping the workers and writing a checkpoint")
+        time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)                # not timeout(1)'s echo of the first
+    else:
+        lines_until(proc.stdout, "checkpoint:")
+    sent = time.time()
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
-    guard.cancel()
+    assert time.time() - sent < 2, time.time() - sent            # at once
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    # 130, or killed by SIGINT itself if it lands while Python exits (its teardown restores the
-    # default handlers); a shell reports both as 130
-    assert proc.returncode in (130, -signal.SIGINT), err
+    assert proc.returncode == 130, err
     assert not surviving(engines), "an engine outlived the trainer"
-    # a second Ctrl-C while stopping may come before the checkpoint is written; what is there is whole
-    if when == "after the checkpoint" or (run_dir / "checkpoint.pt").exists():
+    if when == "while stopping":                                 # no checkpoint yet, and no half of one
+        assert sorted(os.listdir(run_dir)) == ["config.json", "episodes.csv", "trainer.lock"]
+    else:
         assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["T"] > 0
 
 
@@ -1371,19 +1525,14 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
 def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, command, sig):
     table = tmp_path / "table.csv"
     if command == "eval":
-        assert cli("--target", "s", "--subtasks", "none", "--threads", "1", "--steps", "1",
-                   "--run-dir", str(tmp_path / "tiny")).returncode == 0
-        args = ["--eval", str(tmp_path / "tiny" / "checkpoint.pt"), "--episodes", "1000", "--out", str(table)]
+        args = ["--eval", os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt"),
+                "--episodes", "1000", "--out", str(table)]
     else:
         args = ["--benchmark", "60", "--target", "s", "--subtasks", "c", "--threads", "2"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=HERE)
-    deadline = time.time() + 60
-    while time.time() < deadline and not engine_pids(proc.pid):
-        time.sleep(0.2)
-    time.sleep(2)
+    wait_for(lambda: engine_pids(proc.pid), what="an engine")
     engines = engine_pids(proc.pid)
-    assert engines
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 128 + sig, err
@@ -1392,36 +1541,76 @@ def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, comma
     assert not surviving(engines), "an engine outlived the command"
 
 
-def test_killed_engine_is_restarted_and_the_run_goes_on(tmp_path):
-    run_dir = tmp_path / "crash"
-    proc = start_training(run_dir, steps="6000", stall=10)
-    try:
-        os.kill(engine_pids(proc.pid)[0], signal.SIGKILL)
-        out, err = proc.communicate(timeout=180)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, err
-    # ViZDoom raises, or now and then its game waits for good and the watchdog takes over
-    assert ("game failed" in err and "restarting it" in err) or "has not answered for 10 s" in err, err
-    assert "restarts=1" in out.splitlines()[-2]
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
-
-
-def test_an_engine_that_stops_answering_is_killed_and_the_run_goes_on(tmp_path):
-    run_dir = tmp_path / "stall"
-    proc = start_training(run_dir, steps="6000", stall=5)
+@pytest.mark.parametrize("fault", ["killed", "stops answering"])
+def test_an_engine_that_dies_or_stops_answering_is_replaced_and_the_run_goes_on(tmp_path, fault):
+    run_dir = tmp_path / "fault"
+    proc = start_training(run_dir, patch="msc_a3c.STALL_SECONDS = 3")
     victim = engine_pids(proc.pid)[0]
     try:
-        os.kill(victim, signal.SIGSTOP)             # its game's next call waits for good
-        out, err = proc.communicate(timeout=180)
+        os.kill(victim, signal.SIGKILL if fault == "killed" else signal.SIGSTOP)   # SIGSTOP: its call waits for good
+        # ViZDoom raises, or now and then a killed engine's game waits for good too, and the watchdog takes over
+        words = "has not answered for 3 s; killing it and starting the thread again"
+        seen = "".join(lines_until(proc.stderr, "restarting it" if fault == "killed" else words, seconds=30))
+        assert ("game failed" in seen and "restarting it" in seen) or words in seen, seen
+        thread = re.findall(r"thread (\d+) \(", seen)[-1]            # the one replaced
+        wait_for(lambda: len(engine_pids(proc.pid)) == 2, what="the replacement engine")
+        logged = episodes_logged(run_dir)
+
+        def replaced_thread_plays():
+            return any(r["thread"] == thread for r in list(csv.DictReader(open(run_dir / "episodes.csv")))[logged:])
+        wait_for(replaced_thread_plays, what=f"an episode of thread {thread} after the restart")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
-    assert proc.returncode == 0, err
-    assert "has not answered for 5 s; killing it" in err and "game failed" not in err, err
+    assert proc.returncode == 130, err
     assert "restarts=1" in out.splitlines()[-2] and not surviving([victim], wait=0)
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["counters"]["s"] > 6000 and state["counters"]["c"] > 6000
+
+
+def test_a_second_trainer_of_a_run_is_refused_while_eval_and_plot_still_read_it(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "busy"
+    proc = start_training(run_dir, patch="msc_a3c.CHECKPOINT_SECONDS = 1")
+    try:
+        wait_for(lambda: (run_dir / "checkpoint.pt").exists(), what="the first checkpoint")
+        second = cli("--resume", str(run_dir), "--steps", "2000000")
+        assert second.returncode == 3 and second.stdout == "", second
+        assert second.stderr == (f"msc_a3c.py: error: run folder {run_dir} is being trained by process {proc.pid}; "
+                                 f"wait for it, or stop it first\n")
+        monkeypatch.chdir(tmp_path)                                # they only read the run
+        assert msc.main(["--eval", str(run_dir / "checkpoint.pt"), "--episodes", "1", "--out", "t.csv"]) == 0
+        assert msc.main(["--plot", str(run_dir), "--out", "curves.png"]) == 0
+        assert (tmp_path / "t.csv").exists() and (tmp_path / "curves.png").exists()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    assert [int(r["T"]) for r in rows] == sorted(int(r["T"]) for r in rows)   # one writer
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["config"]["resumes"] == 0
+    import fcntl
+    with open(run_dir / "trainer.lock") as lock:                  # it died with its holder
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_a_checkpoint_that_cannot_be_written_says_why_and_keeps_the_last_good_one(tmp_path, small_run,
+                                                                                  monkeypatch, capsys):
+    run_dir = copy_of(small_run, tmp_path)
+    path = os.path.join(run_dir, "checkpoint.pt")
+    good = open(path, "rb").read()
+    os.symlink("/dev/full", path + ".tmp")       # a full disk: every write there fails with ENOSPC
+    monkeypatch.setattr(msc, "training_games", lambda config: CueEnv)
+    assert msc.main(["--resume", run_dir, "--steps", "300"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"msc_a3c.py: run stopped: checkpoint not written in {run_dir}: No space left on device; "
+                   f"the last good one is kept"], err
+    assert open(path, "rb").read() == good and not os.path.lexists(path + ".tmp")
+    # on the timer: one line, and the run goes on to write its last checkpoint
+    os.symlink("/dev/full", path + ".tmp")
+    monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 0.0)
+    assert msc.main(["--resume", run_dir, "--steps", "300"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"msc_a3c.py: checkpoint not written in {run_dir}: No space left on device; the last good one "
+                   f"is kept"], err
+    assert torch.load(path, weights_only=True)["counters"]["c"] > 300
 
 
 def shared_memory_of(engines):
@@ -1449,25 +1638,21 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
             "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
                      "--episodes", "1000", "--threads", "2", "--out", str(tmp_path / "table.csv")],
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
-    if death == "os._exit":                   # a crash of the trainer's own making, once its engines are up
-        argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
-                "signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); sys.argv = sys.argv[1:]; msc_a3c.main()",
-                HERE, *args]
-    else:
-        argv = [sys.executable, os.path.join(HERE, "msc_a3c.py"), *args]
+    # The command line, which says on stderr when each game has started (and told the cleaner of its engine);
+    # SIGUSR1: a crash of the trainer's own making.
+    argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
+            "signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); init = msc_a3c.DoomTask.__init__; "
+            "msc_a3c.DoomTask.__init__ = lambda *a: (init(*a), print('game started', file=sys.stderr, flush=True))[0]; "
+            "sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
     bystander = battle_game()                 # another program's engine: it must be left alone
     bystanders = engine_pids(os.getpid())
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        wanted, deadline = 2, time.time() + 60
-        while time.time() < deadline:                 # its engines up, with their files
-            engines = engine_pids(proc.pid)
-            files = shared_memory_of(engines)
-            if len(engines) == wanted and all(os.path.exists(f) for f in files):
-                break
-            time.sleep(0.2)
-        assert len(engines) == wanted and all(os.path.exists(f) for f in files), (engines, files)
-        time.sleep(2)
+        for _ in range(2):                            # both games
+            lines_until(proc.stderr, "game started")
+        engines = engine_pids(proc.pid)
+        files = shared_memory_of(engines)
+        assert len(engines) == 2 and all(os.path.exists(f) for f in files), (engines, files)
         HARD_DEATH[death](proc)
         proc.wait(30)
         died = time.time()
@@ -1605,7 +1790,7 @@ def picked_by_random_play(game, bonus, measure, variables):
     assert rises >= 2
 
 
-def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest():
+def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest(capsys):
     shipped = os.path.join(HERE, "scenarios", "s.cfg")
     definition = msc.define_task("my_shoot", shipped, 0.01)
     del msc.TASKS["my_shoot"]
@@ -1616,9 +1801,10 @@ def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest():
         msc.restore_tasks({"task_defs": {"my_shoot": elsewhere}})          # a second checkpoint of that run
     finally:
         msc.TASKS.pop("my_shoot", None)
-    with pytest.raises(SystemExit):                                      # other bytes: refused
+    with pytest.raises(SystemExit) as exit_:                             # other bytes: refused
         msc.restore_tasks({"task_defs": {"my_shoot": dict(elsewhere, cfg_sha256="0" * 64)}})
     msc.TASKS.pop("my_shoot", None)
+    assert exit_.value.code == 2 and "changed since the run defined task 'my_shoot'" in capsys.readouterr().err
 
 
 def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bullets():
