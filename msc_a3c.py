@@ -71,7 +71,8 @@ def a3c_loss(logits, values, actions, returns, beta=BETA):
     log_pi_a = log_pi.gather(1, actions[:, None])[:, 0]                # log pi(a_t | s_t)
     # Eq. (2)-(3), negated for descent. Erratum: eq. (3) leaves beta's term outside eta; here eta scales both.
     policy_loss = -(log_pi_a * advantage).sum() - beta * entropy.sum()
-    # Eq. (4), whose "+ eta grad (R - V)^2" would climb the error: descend it, with the usual 1/2.
+    # Erratum: eq. (4)'s "+ eta grad (R - V)^2" would climb the error; descended here. Deviation: the 1/2 halves
+    # eq. (4)'s gradient, printed or as in Mnih et al.'s A3C (a common choice, not measured here).
     value_loss = 0.5 * (returns - values).pow(2).sum()
     return policy_loss + value_loss
 
@@ -95,10 +96,10 @@ def standardise(frames):
     grey level, so that a flat frame stays flat)."""
     x = frames.float().flatten(2)
     # Deviation: the paper does not say how frames are scaled; per frame, brightness and contrast drop out
-    # (measured). Written out: torch.std_mean took 43 us on one stack here, these lines 20 (the same values).
+    # (measured). Written out rather than torch.std_mean for speed (the same values).
     x = x - x.mean(2, keepdim=True)
     std = (x.pow(2).sum(2, keepdim=True) / (x.shape[2] - 1)).sqrt_().clamp_(min=1.0)
-    # Channels-last: torch's CPU convolutions run twice as fast on it here at a batch of one.
+    # Channels-last, for speed of the convolutions at a batch of one (the same values).
     return (x / std).view(frames.shape).contiguous(memory_format=torch.channels_last)
 
 
@@ -140,13 +141,15 @@ class MasterSlaveNet(nn.Module):
     def forward(self, frames, state, task):
         """A rollout's frames (n, 4, H, W) from the LSTM state (h, c) at its start -> the policy logits (n, actions)
         and values (n,) of `task`'s decision network, and the LSTM state after the last frame."""
+        # cnn: (n, 288) features, the rollout as one unbatched sequence; h and c: (layers = 1, 256); out: (n, 256)
         out, state = self.lstm(self.cnn(standardise(frames)), state)
-        out = self.heads[task](out)
+        out = self.heads[task](out)                                  # (n, actions + 1): the logits, then V
         return out[:, :-1], out[:, -1], state
 
     def act(self, frames, state, task, generator):
-        """a_t ~ pi(. | s_t) for one stack of frames (1, 4, H, W): only the playing task's head acts (3.3). The same
-        network as forward, through the LSTM's cell: nn.LSTM on one step is 4x slower (test_msc.py: they agree)."""
+        """a_t ~ pi(. | s_t) for one stack (1, 4, H, W): only the playing task's head acts (3.3). forward's network
+        through the LSTM's cell, for speed; Part II may play a compiled copy (both tested equal, test_msc.py)."""
+        # lstm_cell: nn.LSTM's weights in its gate order (input, forget, cell, output); h, c: (batch = 1, 256)
         lstm = self.lstm
         h, c = torch.lstm_cell(self.cnn(standardise(frames)), state,
                                lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
@@ -194,6 +197,7 @@ def assign_threads(target, subtasks, n_threads):
     """3.4: the master gets half the threads, the slaves share the rest as evenly as possible."""
     if not subtasks:
         return [target] * n_threads
+    # Every slave keeps a thread: below 2 x subtasks threads the master gets less than half (4 threads, 3 subtasks: 1).
     n_master = min((n_threads + 1) // 2, n_threads - len(subtasks))
     rest = n_threads - n_master
     return [target] * n_master + [subtasks[j % len(subtasks)] for j in range(rest)]
@@ -217,11 +221,18 @@ def schedules(config):
 # ---------------------------------------------------------------------------
 def actor_learner(run, thread_id, task, game, generator):
     """One asynchronous actor-learner of Algorithm 1: plays `task` in `game` until T_i passes Threshold_i."""
-    # run holds Algorithm 1's globals: shared[name], theta^p and each theta_i^d as one flat vector (whose views
-    # are the parameters), optimizers[name] (SharedRMSProp), counters (T, T_i) under lock, thresholds,
-    # schedules (anneal's arguments), config, and local[slot], the copies theta' (net, its flat vectors, and
-    # params[task], the tensors the gradient is taken of); stop, slots, finite_gradient and log_episode are
-    # the machinery's. game: reset() -> first frame; step(a) -> (r, terminal, next frame); measures().
+    # run, Algorithm 1's globals first:
+    #   shared[name]      theta^p ("perception") and each theta_i^d (by task), one flat vector each (whose views
+    #                     are the network's parameters)
+    #   counters, lock    T and each T_i, changed under the lock
+    #   thresholds        Threshold_i by task
+    #   optimizers[name]  SharedRMSProp of each network, with its shared g
+    #   schedules[name]   anneal's (initial, start, end) for eta^p ("perception") and each eta_i^d
+    #   local[slot]       a copy theta': net, flat[name] (views of net), params[task] (what gradients are taken of)
+    #   config            its reward_scale[task] is read
+    # then the machinery's: slots (RolloutSlots), stop (an Event), finite_gradient(thread, task, norm) and
+    # log_episode(task, thread, reward, length, measures). game: reset() -> first frame; step(a) -> (r,
+    # terminal, next frame or None); measures().
     frames = np.zeros((T_MAX + 1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)  # s_t_start .. s_t
     actions = np.zeros(T_MAX, dtype=np.int64)
     rewards = np.zeros(T_MAX, dtype=np.float32)
@@ -259,14 +270,16 @@ def actor_learner(run, thread_id, task, game, generator):
             # The rollout again with gradients: the CNN on all frames at once, the LSTM from the state saved at
             # t_start; the same theta' throughout, so the same gradient as keeping the acting graph. A
             # non-terminal s_t rides along for R.
-            m = n if done else n + 1
-            logits, values, _ = local.net(torch.from_numpy(frames[:m]), start_state, task)
-            # R = 0 for terminal s_t, else V(s_t). Deviation: an episode ended by its time limit counts as terminal.
+            n_frames = n if done else n + 1
+            logits, values, _ = local.net(torch.from_numpy(frames[:n_frames]), start_state, task)
+            # R = 0 for terminal s_t, else V(s_t); an episode ended by its time limit is terminal, as the paper's
+            # tasks have it (4.1: each episode ends after so many ticks).
             R = 0.0 if done else values[n].item()
             returns = torch.from_numpy(n_step_returns(rewards[:n], R))   # for i in t-1 .. t_start: R <- r_i + gamma R
             loss = a3c_loss(logits[:n], values[:n], torch.from_numpy(actions[:n]), returns)
-            # Accumulate d theta^p and d theta_i^d wrt eq. (3)-(4) over the rollout, from zero (Algorithm 1's "reset
-            # gradients"): one vector, perception first, then the head.
+            # Accumulate d theta^p and d theta_i^d over the rollout, from zero (Algorithm 1's "reset gradients"):
+            # Algorithm 1 names eq. (3) only; the value's eq. (4) is accumulated too (A3C's critic). One vector,
+            # perception first, then the head.
             d_theta = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, local.params[task])])
             norm = float(d_theta.norm())
             if run.finite_gradient(thread_id, task, norm):            # a non-finite one is never applied
@@ -298,7 +311,6 @@ import ctypes
 import fcntl
 import functools
 import gzip
-import glob
 import hashlib
 import io
 import json
@@ -320,7 +332,6 @@ SCENARIOS = os.path.join(HERE, "scenarios")
 MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1; DoomTask.step)
 STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
-STEPS_PER_CORE = 600           # agent steps/s a core (results/throughput.md), for the first estimate
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
@@ -517,13 +528,11 @@ class DoomTask:
         self.game = game
         # Its engine process, by pid and start time, told to the engine cleaner if main started one (one write
         # under PIPE_BUF: atomic among threads); an engine that died at once leaves only its files to clean.
-        instance_id, started = game.get_instance_id(), 0
+        instance_id = game.get_instance_id()
         pid = engine_pid(instance_id)
-        with contextlib.suppress(OSError):
-            started = start_time(pid) if pid else 0
-        self.engine = (pid, started)
+        self.engine = (pid, start_time(pid))
         if ENGINE_CLEANER is not None:
-            os.write(ENGINE_CLEANER, f"{pid} {started} {instance_id}\n".encode())
+            os.write(ENGINE_CLEANER, f"{pid} {self.engine[1]} {instance_id}\n".encode())
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
         self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
         self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
@@ -593,9 +602,9 @@ def training_games(config):
 def engine_pid(instance_id):
     """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
     helper thread of ViZDoom's, so every thread's children are searched), or None."""
-    for children in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
+    for thread in os.listdir(f"/proc/{os.getpid()}/task"):
         pids = []
-        with contextlib.suppress(OSError), open(children) as f:
+        with contextlib.suppress(OSError), open(f"/proc/{os.getpid()}/task/{thread}/children") as f:
             pids = f.read().split()
         for pid in pids:
             with contextlib.suppress(OSError), open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -605,17 +614,18 @@ def engine_pid(instance_id):
 
 
 def start_time(pid):
-    """A process's start time (clock ticks since boot), which tells it apart from a later one with its pid."""
-    with open(f"/proc/{pid}/stat") as f:
+    """A process's start time (clock ticks since boot), which tells it apart from a later one with its pid; 0 if
+    it is gone."""
+    with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as f:
         return f.read().rpartition(")")[2].split()[19]
+    return 0
 
 
 def kill_engine(pid, started):
     """SIGKILL the engine `pid` if that very process (its start time `started`) still runs."""
-    with contextlib.suppress(OSError):     # gone already
-        with open(f"/proc/{pid}/comm") as f:
-            if f.read().strip() == "vizdoom" and start_time(pid) == str(started):
-                os.kill(int(pid), signal.SIGKILL)
+    with contextlib.suppress(OSError), open(f"/proc/{pid}/comm") as f:     # OSError: gone already
+        if f.read().strip() == "vizdoom" and start_time(pid) == str(started):
+            os.kill(int(pid), signal.SIGKILL)
 
 
 def start_engine_cleaner():
@@ -661,11 +671,10 @@ SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
 
 
 def on_signal(signum, _frame):
-    """Ctrl-C and SIGTERM. Outside a training run: unwind (games close) and exit 128 + signal. In one, the first
-    stops the workers and writes a checkpoint; a repeat, or any signal once it is written, exits at once (the
-    engine cleaner kills the engines; the last checkpoint is whole)."""
-    if SIGNALS.written:
-        os._exit(128 + signum)
+    """Ctrl-C, SIGTERM: outside a run, unwind (games close) and exit 128 + signal; in one, stop with a checkpoint;
+    a repeat, or one once it is written, exits at once (the engine cleaner kills the engines)."""
+    if SIGNALS.written or SIGNALS.first is not None and time.time() - SIGNALS.at >= SAME_SIGNAL_SECONDS:
+        os._exit(128 + signum)             # a signal within SAME_SIGNAL_SECONDS is timeout(1)'s echo: one signal
     if SIGNALS.run is None:
         raise SystemExit(128 + signum)
     if SIGNALS.first is None:
@@ -673,8 +682,6 @@ def on_signal(signum, _frame):
         SIGNALS.run.stop.set()
         print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
               f"(again to quit at once)", file=sys.stderr, flush=True)
-    elif time.time() - SIGNALS.at >= SAME_SIGNAL_SECONDS:   # timeout(1) signals us, then our group: one signal
-        os._exit(128 + signum)
 
 
 # ---------------------------------------------------------------------------
@@ -688,19 +695,19 @@ class OneTask(nn.Module):
         super().__init__()
         self.cnn, self.lstm, self.head = net.cnn, net.lstm, net.heads[task]
 
-    def forward(self, frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
-        out, (h, c) = self.lstm(self.cnn(standardise(frames)), (h, c))
+    def forward(self, frames: torch.Tensor, state: Tuple[torch.Tensor, torch.Tensor]):
+        out, state = self.lstm(self.cnn(standardise(frames)), state)
         out = self.head(out)
-        return out[:, :-1], out[:, -1], h, c
+        return out[:, :-1], out[:, -1], state
 
     @torch.jit.export
-    def act(self, frames: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
-            generator: torch.Generator) -> Tuple[int, torch.Tensor, torch.Tensor]:
+    def act(self, frames: torch.Tensor, state: Tuple[torch.Tensor, torch.Tensor],
+            generator: torch.Generator) -> Tuple[int, Tuple[torch.Tensor, torch.Tensor]]:
         lstm = self.lstm
-        h, c = torch.lstm_cell(self.cnn(standardise(frames)), [h, c],
+        h, c = torch.lstm_cell(self.cnn(standardise(frames)), [state[0], state[1]],
                                lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
         logits = self.head(h)[:, :-1]
-        return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), h, c
+        return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), (h, c)
 
 
 class CompiledNet(MasterSlaveNet):
@@ -712,12 +719,10 @@ class CompiledNet(MasterSlaveNet):
         return self
 
     def forward(self, frames, state, task):
-        logits, values, h, c = self.compiled[task](frames, *state)
-        return logits, values, (h, c)
+        return self.compiled[task](frames, state)
 
     def act(self, frames, state, task, generator):
-        action, h, c = self.compiled[task].act(frames, *state, generator)
-        return action, (h, c)
+        return self.compiled[task].act(frames, state, generator)
 
 
 @functools.lru_cache(maxsize=None)
@@ -734,19 +739,15 @@ def compiled_path():
 def flatten_into(params):
     """Make `params` views of one new contiguous vector, so syncs and updates are single tensor ops."""
     flat = torch.cat([p.detach().reshape(-1) for p in params])
-    offset = 0
-    for p in params:
-        p.data = flat[offset:offset + p.numel()].view_as(p)
-        offset += p.numel()
+    for p, piece in zip(params, flat.split([p.numel() for p in params])):
+        p.data = piece.view_as(p)
     return flat
 
 
 def parameter_groups(net):
     """The networks of section 3.4, each as one flat vector: 'perception' and one per task head."""
-    groups = {"perception": flatten_into(net.perception())}
-    for task, head in net.heads.items():
-        groups[task] = flatten_into(list(head.parameters()))
-    return groups
+    return {"perception": flatten_into(net.perception()),
+            **{task: flatten_into(list(head.parameters())) for task, head in net.heads.items()}}
 
 
 def local_network(tasks):
@@ -841,15 +842,14 @@ def new_run(config, make_env, resume_state=None, threads=None, body=actor_learne
     shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks}))
     optimizers = {name: SharedRMSProp(flat) for name, flat in shared.items()}
     counters = {"T": 0, **{t: 0 for t in tasks}}
-    rng_states = {}
     if resume_state is not None:
         for name, flat in shared.items():
             flat.copy_(resume_state["params"][name])
             optimizers[name].g.copy_(resume_state["rmsprop_g"][name])
         counters.update(resume_state["counters"])
-        rng_states = resume_state.get("rng_states", {})
-    run = new_workers(threads or config["thread_tasks"], body, make_env, config["seed"] * 1000 + 1000003 * config["resumes"],
-                  rng_states, CORES + ROLLOUT_SLOTS_OVER_CORES, tasks)
+    seed = config["seed"] * 1000 + 1000003 * config["resumes"]        # a worker adds its thread's number
+    run = new_workers(threads or config["thread_tasks"], body, make_env, seed, (resume_state or {}).get("rng_states"),
+                      CORES + ROLLOUT_SLOTS_OVER_CORES, tasks)
     run.__dict__.update(
         config=config, dir=config["run_dir"], shared=shared, optimizers=optimizers, counters=counters,
         thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
@@ -916,9 +916,8 @@ def worker(run, thread_id, replaced=False):
 
 
 def replace(run, thread_id, game):
-    """The one restart path: take `game` from its thread, once (its worker and the watchdog may both find its
-    engine gone), and unless the run is stopping queue a new worker in its place -> None if taken already,
-    else whether one is queued."""
+    """The one restart path: take `game` from its thread, once (its worker and the watchdog may both find it dead),
+    and unless the run stops queue a new worker in its place -> None if taken already, else whether queued."""
     with run.lock:
         if run.games.get(thread_id) is not game:
             return None
@@ -1008,8 +1007,7 @@ def status_line(run, started, history):
     parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
              f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
     for task in run.config["tasks"]:
-        recent = run.recent[task]
-        mean = f"{np.mean(recent):.2f}" if recent else "-"
+        mean = f"{np.mean(run.recent[task]):.2f}" if run.recent[task] else "-"
         lr = anneal(counters[task], *run.schedules[task])
         faults = "".join(f" {name}={counts[task]}" for name, counts in
                          (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
@@ -1117,8 +1115,7 @@ def lock_run_folder(run_dir):
         fail(f"run folder {run_dir} is being trained by process {handle.read().strip() or '?'}; "
              f"wait for it, or stop it first", status=3)
     handle.truncate(0)
-    handle.write(f"{os.getpid()}\n")
-    handle.flush()
+    print(os.getpid(), file=handle, flush=True)
     return handle
 
 
@@ -1230,13 +1227,11 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
     task = states[0]["config"]["target"]
     measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
                                        if m in TASKS[task]["measures"]]
-    label = {"reward": "Reward", "length": "Length", "kills": "Frag", "items": "Items", "medkits": "Medkits",
-             "health": "Health"}
+    label = {m: "Frag" if m == "kills" else m.title() for m in measures}
     rows, played, screens = [], [], None if record is None else []
     for path, state in zip(paths, states):
         results = evaluate(state, episodes, seed, record=screens, threads=threads)
-        config = state["config"]
-        row = {"checkpoint": path, "target": task, "subtasks": "+".join(config["subtasks"]) or "none",
+        row = {"checkpoint": path, "target": task, "subtasks": "+".join(state["config"]["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
         played += [{"checkpoint": path, "episode": r["episode"], "seed": r["seed"], **{m: r[m] for m in measures}}
                    for r in results]
@@ -1311,12 +1306,10 @@ def episode_rows(run_dir):
     if not os.path.isfile(path) and not os.path.isfile(path + ".gz"):
         fail(f"{path} not found (nor {path}.gz); give run folders")
     try:
-        if os.path.isfile(path + ".gz"):
-            with gzip.open(path + ".gz", "rt", newline="") as f:
-                rows += list(csv.DictReader(f))
-        if os.path.isfile(path):
-            with open(path, newline="") as f:
-                rows += list(csv.DictReader(f))
+        for name, opener in ((path + ".gz", gzip.open), (path, open)):
+            if os.path.isfile(name):
+                with opener(name, "rt", newline="") as f:
+                    rows += list(csv.DictReader(f))
     except (OSError, EOFError, UnicodeDecodeError, csv.Error) as error:   # gzip's BadGzipFile is an OSError
         fail(f"the episodes of {run_dir} cannot be read ({type(error).__name__}: {error})")
     return rows
@@ -1384,6 +1377,7 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
 def play(run, thread_id, task, game, generator, policy):
     """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True), played by
     the rollout slot's copy theta' (compiled before the measurement starts)."""
+    torch.set_grad_enabled(False)                     # in this thread only
     frames = np.zeros((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     frames[0], state = game.reset(), zero_state()
     while not run.stop.is_set():
@@ -1391,8 +1385,7 @@ def play(run, thread_id, task, game, generator, policy):
             n, done = 0, False
             while not done and n < T_MAX:
                 if policy:
-                    with torch.no_grad():
-                        action, state = run.local[slot].net.act(torch.from_numpy(frames), state, task, generator)
+                    action, state = run.local[slot].net.act(torch.from_numpy(frames), state, task, generator)
                 else:
                     action = int(torch.randint(TASKS[task]["n_actions"], (1,), generator=generator))
                 _, done, frame = game.step(action)
@@ -1446,19 +1439,17 @@ def benchmark(config, seconds, make_env=None):
 def number(kind, valid, words):
     """An argparse type: text read by `kind` and accepted by `valid`, or the error 'expected WORDS, got TEXT'."""
     def read(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            value = None
-        if value is None or not valid(value):
-            raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}")
-        return value
+        with contextlib.suppress(ValueError):
+            if valid(value := kind(text)):
+                return value
+        raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}")
     return read
 
 
 positive_int = number(int, lambda v: v > 0, "a positive integer")
 non_negative_int = number(int, lambda v: v >= 0, "an integer >= 0")
 positive_float = number(float, lambda v: v > 0 and math.isfinite(v), "a positive number")
+non_negative_float = number(float, lambda v: v >= 0 and math.isfinite(v), "a number >= 0")
 
 
 def parse_args(argv):
@@ -1554,10 +1545,8 @@ def parse_task_options(texts):
         if counted:
             rest = counted.group(1)
             try:
-                pickups = float(counted.group(2))
-            except ValueError:
-                pickups = -1.0
-            if not (math.isfinite(pickups) and pickups >= 0):
+                pickups = non_negative_float(counted.group(2))
+            except argparse.ArgumentTypeError:
                 fail(f"--task {text!r}: pickups=REWARD takes a number >= 0, not {counted.group(2)!r}")
         path, scale = rest, 1.0
         head, colon, tail = rest.rpartition(":")
@@ -1688,11 +1677,6 @@ def main(argv=None):
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
-    total = sum(config["thresholds"].values())
-    left = max(total - (state["counters"]["T"] if state else 0), 0)
-    speed = STEPS_PER_CORE * min(CORES, config["threads"])
-    print(f"steps: {total} in all tasks ({total * FRAME_SKIP} frames), {left} to go: roughly "
-          f"{duration(left / speed)} at {speed} agent steps/s ({STEPS_PER_CORE} per core, as benchmarked)", flush=True)
     try:
         train(config, resume_state=state)
     except (RuntimeError, OSError) as error:
