@@ -19,8 +19,8 @@
 # status 3 (a lock on OUT/ROW.lock, flock's, which the system drops when its runner ends, however it
 # ends; without flock the grid runs unlocked and --row is refused). Each row
 # writes only OUT/ROW/ and OUT/ROW.* (its log and lock); bad input: one line, exit status 2.
-# A finished row drops its checkpoint and compresses its episodes.csv; a row of an EVALUATE target keeps
-# agent.pt (the weights, for --eval).
+# A finished row drops its checkpoint and the trainer's lock file and compresses its episodes.csv; a row
+# of an EVALUATE target keeps agent.pt (the weights, for --eval).
 set -euo pipefail
 cd "$(dirname "$0")"
 here=$(pwd)
@@ -118,6 +118,8 @@ with open(os.path.join(run, "row.txt.tmp"), "w") as f:
             + "".join(f"T_{k} {v}\n" for k, v in state["counters"].items() if k != "T"))
 os.replace(os.path.join(run, "row.txt.tmp"), os.path.join(run, "row.txt"))
 os.remove(os.path.join(run, "checkpoint.pt"))
+if os.path.exists(os.path.join(run, "trainer.lock")):   # the trainer's lock, dropped with it: nothing to keep
+    os.remove(os.path.join(run, "trainer.lock"))
 EOF
 }
 

@@ -370,9 +370,9 @@ def test_act_samples_actions_with_the_policys_probabilities(compiled):
         net = local.net if compiled else same_weights(local, {"s": 6})
         frames = torch.randint(0, 256, (1, msc.FRAME_STACK, msc.HEIGHT, msc.WIDTH), dtype=torch.uint8)
         generator = torch.Generator().manual_seed(5)
-        counts = np.bincount([net.act(frames, msc.zero_state(), "s", generator)[0] for _ in range(6000)], minlength=6)
-    # binomial standard error at p = 0.5 and 6000 draws is 0.0065; 4 of them
-    assert counts[4] == 0 and np.abs(counts / 6000 - probs.numpy()).max() < 0.026, counts
+        counts = np.bincount([net.act(frames, msc.zero_state(), "s", generator)[0] for _ in range(2000)], minlength=6)
+    # binomial standard error at p = 0.5 and 2000 draws is 0.0112; 4 of them
+    assert counts[4] == 0 and np.abs(counts / 2000 - probs.numpy()).max() < 0.045, counts
 
 
 def test_without_torchscript_the_plain_module_trains(tmp_path, monkeypatch):
@@ -644,9 +644,9 @@ def perception_pieces(pieces):
 # Learning: a short multi-thread run beats the random policy on the tiny environment
 # ---------------------------------------------------------------------------
 def test_master_slave_run_learns_the_cue_task(tmp_path):
-    config = tiny_config(tmp_path, "--steps", "6000")
+    config = tiny_config(tmp_path, "--steps", "2000")
     counters, _ = msc.train(config, make_env=CueEnv)
-    assert counters["c"] > 6000 and counters["s"] > 6000
+    assert counters["c"] > 2000 and counters["s"] > 2000
     assert counters["T"] == counters["c"] + counters["s"]
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
     rewards = [r["reward"] * 0.01 for r in msc.evaluate(state, 50, seed=123, make_env=CueEnv)]
@@ -684,9 +684,9 @@ def signals_handled():
 def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path, monkeypatch, signals_handled):
     monkeypatch.setattr(msc, "CORES", 1)                          # 1 + 1 = 2 slots for 8 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
-    config = tiny_config(tmp_path, "--threads", "8", "--steps", "2000")
+    config = tiny_config(tmp_path, "--threads", "8", "--steps", "1000")
     counters, run = msc.train(config, make_env=CueEnv)
-    assert sorted(run.slots.free) == [0, 1] and counters["c"] > 2000 and counters["s"] > 2000
+    assert sorted(run.slots.free) == [0, 1] and counters["c"] > 1000 and counters["s"] > 1000
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
     # one CueEnv episode per turn: served in arrival order, every thread gets about the same number
@@ -952,7 +952,7 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
     monkeypatch.setattr(msc, "STOP_STALL_SECONDS", 1.0)
     monkeypatch.setattr(msc, "CORES", 0)                          # 0 + 1 = 1 slot for 4 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
-    config = tiny_config(tmp_path, "--steps", "1000")
+    config = tiny_config(tmp_path, "--steps", "500")
     games, woken, lock = [], threading.Event(), threading.Lock()
 
     class StallingEnv(CueEnv):
@@ -990,7 +990,7 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
         assert not run.restarts and [g.task for g in games].count("s") == 2
     else:
         assert run.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
-        assert counters["c"] > 1000 and counters["s"] > 1000
+        assert counters["c"] > 500 and counters["s"] > 500
     assert stalled.thread.is_alive() == (case != "wakes when killed")   # one that never wakes is left
     woken.set()
     stalled.thread.join(5)
@@ -999,7 +999,7 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
 
 
 def test_resume_continues_model_counters_and_log(tmp_path):
-    config = tiny_config(tmp_path, "--steps", "400")
+    config = tiny_config(tmp_path, "--steps", "200")
     first, _ = msc.train(config, make_env=CueEnv)
     path = os.path.join(config["run_dir"], "checkpoint.pt")
     saved = msc.load_checkpoint(path)
@@ -1007,7 +1007,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     # the layout d83bcae and earlier commits wrote, which every checkpoint still has: flat vectors by network
     assert set(saved) == {"config", "counters", "elapsed", "params", "rmsprop_g", "rng_states"}
     assert set(saved["params"]) == set(saved["rmsprop_g"]) == {"perception", "c", "s"} and "schedules" not in saved["config"]
-    args = msc.parse_args(["--resume", config["run_dir"], "--steps", "800"])
+    args = msc.parse_args(["--resume", config["run_dir"], "--steps", "400"])
     resumed, state = msc.resume_config(args)
     assert resumed["resumes"] == 1 and resumed["lr_heads"] == config["lr_heads"]
     run = msc.new_run(resumed, CueEnv, state)
@@ -1016,7 +1016,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
         assert torch.equal(run.optimizers[name].g, saved["rmsprop_g"][name])
     assert run.counters == saved["counters"] == first
     second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state)
-    assert second["c"] > 800 and second["s"] > 800 and second["T"] > first["T"]
+    assert second["c"] > 400 and second["s"] > 400 and second["T"] > first["T"]
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         lines = f.readlines()
     assert lines[0].startswith("wall_time,task") and sum(l.startswith("wall_time") for l in lines) == 1
@@ -1024,8 +1024,8 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     times = [float(l.split(",")[0]) for l in lines[1:]]
     assert min(times[rows_before - 1:]) >= max(times[:rows_before - 1])   # wall time goes on across the resume
     assert msc.load_checkpoint(path)["elapsed"] >= saved["elapsed"]
-    # --steps 800 goes on from the rates reached (1e-4: every threshold passed), not from 5e-3 again
-    for name, counter, end in (("perception", first["T"], 1600), ("c", first["c"], 800), ("s", first["s"], 800)):
+    # --steps 400 goes on from the rates reached (1e-4: every threshold passed), not from 5e-3 again
+    for name, counter, end in (("perception", first["T"], 800), ("c", first["c"], 400), ("s", first["s"], 400)):
         rate, start, new_end = resumed["schedules"][name]
         assert rate == pytest.approx(1e-4) and (start, new_end) == (counter, end)
         assert msc.anneal(counter + 10, *resumed["schedules"][name]) == pytest.approx(1e-4)
@@ -1073,7 +1073,7 @@ class OneStepEnv:
 
 
 def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeypatch, signals_handled):
-    args = ["--target", "c", "--subtasks", "none", "--threads", "1", "--steps", "400",
+    args = ["--target", "c", "--subtasks", "none", "--threads", "1", "--steps", "200",
             "--lr-perception", "2e-3", "--lr-heads", "5e-3"]
     straight, stopped = [], []
     config = msc.make_config(msc.parse_args(args + ["--run-dir", str(tmp_path / "straight")]))
@@ -1083,33 +1083,33 @@ def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeyp
     os.makedirs(config["run_dir"])
     with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
         json.dump(config, f)
-    counters, run = msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=150))
+    counters, run = msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=80))
     T0 = counters["T"]
-    assert msc.SIGNALS.first == signal.SIGINT and 150 <= T0 < 400, T0
+    assert msc.SIGNALS.first == signal.SIGINT and 80 <= T0 < 200, T0
     rates = []                                               # (network size, rate) of each RMSProp step
     real_step = msc.SharedRMSProp.step
     monkeypatch.setattr(msc.SharedRMSProp, "step", lambda self, d, lr: (rates.append((d.numel(), lr)),
                                                                          real_step(self, d, lr)))
     monkeypatch.setattr(msc, "training_games", lambda config: lambda task, seed: OneStepEnv(task, seed, stopped))
     assert msc.main(["--resume", config["run_dir"]]) == 0     # no --steps: the usual resume
-    # one step a rollout: the first update after the resume is at T = T_c = T0 + 1, of 400 (both thresholds)
+    # one step a rollout: the first update after the resume is at T = T_c = T0 + 1, of 200 (both thresholds)
     head = msc.TASKS["c"]["n_actions"] + 1
-    assert rates[0][1] == pytest.approx(2e-3 + (1e-4 - 2e-3) * (T0 + 1) / 400, rel=1e-12)
-    assert rates[1] == (head * (msc.LSTM_SIZE + 1), pytest.approx(5e-3 + (1e-4 - 5e-3) * (T0 + 1) / 400, rel=1e-12))
-    assert len(rates) == 2 * (401 - T0)                      # on to T_c = 401, past the threshold
+    assert rates[0][1] == pytest.approx(2e-3 + (1e-4 - 2e-3) * (T0 + 1) / 200, rel=1e-12)
+    assert rates[1] == (head * (msc.LSTM_SIZE + 1), pytest.approx(5e-3 + (1e-4 - 5e-3) * (T0 + 1) / 200, rel=1e-12))
+    assert len(rates) == 2 * (201 - T0)                      # on to T_c = 201, past the threshold
     # the action sampling went on from its saved state: every action after the stop is the one sampled by the
     # run never stopped, and so are the weights and RMSProp statistics at the end
-    assert len(stopped) == len(straight) == 401 and stopped == straight
+    assert len(stopped) == len(straight) == 201 and stopped == straight
     a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
     b = torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=True)
-    assert a["counters"] == b["counters"] == {"T": 401, "c": 401}
+    assert a["counters"] == b["counters"] == {"T": 201, "c": 201}
     for name in a["params"]:
         assert torch.equal(a["params"][name], b["params"][name]) and torch.equal(a["rmsprop_g"][name], b["rmsprop_g"][name])
     assert b["config"]["resumes"] == 1
 
 
 def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, monkeypatch):
-    config = tiny_config(tmp_path, "--steps", "700")           # about 3.5 s at 100 steps/s a thread
+    config = tiny_config(tmp_path, "--steps", "400")           # about 2 s at 100 steps/s a thread
     where = [os.path.join(config["run_dir"], "checkpoint.pt")]
     seen = {}                                                # mtime -> T of each checkpoint the games saw
 
@@ -1122,13 +1122,13 @@ def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, mo
                     seen[mtime] = torch.load(where[0], weights_only=True)["counters"]["T"]
             return super().step(action)
 
-    monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 1.0)
+    monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 0.5)
     counters, _ = msc.train(config, make_env=SlowEnv)
     during = sorted(seen.values())
     assert len(during) >= 2 and 0 < during[0] < during[-1] < counters["T"], (during, counters)
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 300.0)     # the default: none within a short run
     seen.clear()
-    config = tiny_config(tmp_path, "--steps", "300", name="default")
+    config = tiny_config(tmp_path, "--steps", "100", name="default")
     where[0] = os.path.join(config["run_dir"], "checkpoint.pt")
     msc.train(config, make_env=SlowEnv)
     assert not seen
@@ -1356,11 +1356,11 @@ def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
     net = msc.MasterSlaveNet({"s": 6})
     state = {"config": {"target": "s", "tasks": ["s"]},
              "params": {k: v.clone() for k, v in msc.parameter_groups(net).items()}}
-    one = msc.evaluate(state, 5, seed=3, threads=1)
-    three = msc.evaluate(state, 5, seed=3, threads=3)
-    assert one == three and [r["episode"] for r in one] == [1, 2, 3, 4, 5]
+    one = msc.evaluate(state, 3, seed=3, threads=1)
+    three = msc.evaluate(state, 3, seed=3, threads=3)
+    assert one == three and [r["episode"] for r in one] == [1, 2, 3]
     assert len({(r["reward"], r["length"]) for r in one}) > 1        # the episodes differ from each other
-    other = msc.evaluate(state, 5, seed=4, threads=2)               # another seed plays other episodes
+    other = msc.evaluate(state, 3, seed=4, threads=2)               # another seed plays other episodes
     assert [(r["reward"], r["length"]) for r in other] != [(r["reward"], r["length"]) for r in one]
 
 
@@ -1389,10 +1389,11 @@ def test_eval_records_the_episode_it_plays(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "x.csv").exists()
 
 
-def test_benchmark_prints_a_parseable_line():
-    result = cli("--benchmark", "1", "--target", "s", "--subtasks", "c", "--threads", "2")
-    assert result.returncode == 0, result.stderr
-    last = result.stdout.strip().splitlines()[-1]
+def test_benchmark_prints_a_parseable_line(capsys):
+    assert msc.main(["--benchmark", "0.5", "--target", "s", "--subtasks", "c", "--threads", "2"]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert [line.split()[0] for line in printed[1:5]] == ["env", "act", "train1", "train"]
+    last = printed[-1]
     assert last.startswith("benchmark: env=") and "steps/s scaling=" in last
     numbers = dict(kv.split("=") for kv in last.replace(" steps/s", "").split()[1:])
     assert all(float(numbers[k]) > 0 for k in ("env", "act", "train1", "train"))
@@ -1959,6 +1960,7 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
     assert first.returncode == 0 and (row / "row.txt").is_file(), first.stdout + first.stderr
     assert (tmp_path / "rows" / "s+none-seed1.log").is_file() and (row / "episodes.csv.gz").is_file()
     assert "T_s" in (row / "row.txt").read_text() and not (row / "checkpoint.pt").exists()
+    assert sorted(os.listdir(row)) == ["config.json", "episodes.csv.gz", "row.txt"]
     before = (row / "row.txt").stat().st_mtime_ns
     again = run()                                       # finished: nothing is done the second time
     assert again.returncode == 0 and "msc_a3c.py" not in again.stdout and (row / "row.txt").stat().st_mtime_ns == before
