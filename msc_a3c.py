@@ -312,6 +312,7 @@ import fcntl
 import functools
 import gzip
 import hashlib
+import importlib
 import io
 import json
 import re
@@ -342,7 +343,6 @@ MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run st
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
 MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-EVAL_THREADS = CORES           # --eval: games played at once
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and results/throughput.md)
 RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
@@ -575,10 +575,8 @@ class DoomTask:
 
     def measures(self):
         """The task's measures at this moment (health, kills, items, medkits picked, where they apply)."""
-        measures = {m: self.game.get_game_variable(v) for m, v in self.variables.items()}
-        if self.counted:
-            measures[self.counted] = self.pickups
-        return measures
+        counted = {self.counted: self.pickups} if self.counted else {}
+        return {m: self.game.get_game_variable(v) for m, v in self.variables.items()} | counted
 
     def close(self):
         """End the game; an engine already dead is no error."""
@@ -650,9 +648,7 @@ def engine_cleaner(pipe):
     os.setsid()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
-    data = b""
-    while chunk := os.read(pipe, 4096):
-        data += chunk
+    data = b"".join(iter(lambda: os.read(pipe, 4096), b""))        # until the trainer's end closes it
     engines = [line.split() for line in data.decode().splitlines()]
     for pid, started, _ in engines:
         kill_engine(pid, started)
@@ -712,11 +708,7 @@ class OneTask(nn.Module):
 
 class CompiledNet(MasterSlaveNet):
     """MasterSlaveNet whose forward and act are one TorchScript call each, run in C++ without Python's GIL: with
-    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md). Script after flattening."""
-
-    def script(self):
-        self.compiled = {task: compiled(OneTask(self, task)) for task in self.heads}
-        return self
+    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md); local_network compiles it."""
 
     def forward(self, frames, state, task):
         return self.compiled[task](frames, state)
@@ -755,9 +747,9 @@ def local_network(tasks):
     its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
     sizes = {t: TASKS[t]["n_actions"] for t in tasks}
     net = CompiledNet(sizes) if torchscript_compiles() else MasterSlaveNet(sizes)
-    flat = parameter_groups(net)                     # before scripting: the compiled modules hold the views
-    if torchscript_compiles():
-        net.script()
+    flat = parameter_groups(net)
+    if torchscript_compiles():                       # after flattening: the compiled modules hold the views
+        net.compiled = {task: compiled(OneTask(net, task)) for task in tasks}
     return types.SimpleNamespace(net=net, flat=flat,
                                  params={t: net.perception() + list(net.heads[t].parameters()) for t in tasks})
 
@@ -994,8 +986,8 @@ def duration(seconds):
 
 
 def status_line(run, started, history):
-    """Elapsed time, T, fraction done, time left, speed, and per task T_i, learning rate and recent mean reward;
-    history holds (time, T) of earlier lines: the speed is since the last one, the time left uses the oldest."""
+    """Elapsed time, T, fraction done, time left, speed, per task T_i, rate and mean reward (and the speed and rates
+    as curves); history: (time, T) of earlier lines, the speed since the last one, the time left from the oldest."""
     now = time.time()
     with run.lock:
         counters = dict(run.counters)
@@ -1006,13 +998,16 @@ def status_line(run, started, history):
     eta = duration(left / window_rate) if window_rate > 0 else "?"
     parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
              f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
+    curves = {"agent steps per s": rate}
+    for name, schedule in run.schedules.items():          # eta^p with T, each eta_i^d with its T_i
+        curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
     for task in run.config["tasks"]:
         mean = f"{np.mean(run.recent[task]):.2f}" if run.recent[task] else "-"
-        lr = anneal(counters[task], *run.schedules[task])
+        lr = curves[f"learning rate/{task}"]
         faults = "".join(f" {name}={counts[task]}" for name, counts in
                          (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
         parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
-    return " | ".join(parts), (now, T)
+    return " | ".join(parts), (now, T), curves
 
 
 def resident_mb():
@@ -1025,13 +1020,13 @@ def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = new_run(config, make_env or training_games(config), resume_state)
     csv_path = os.path.join(run.dir, "episodes.csv")
-    new_file = not os.path.exists(csv_path)
     csv_file = open(csv_path, "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_FIELDS)
-    if new_file:
+    if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
         writer.writeheader()
     started = time.time()
     run.started = started - (resume_state or {}).get("elapsed", 0.0)   # wall time counts across resumes
+    board = live_curves(run, resume_state) if config.get("tensorboard") else None
 
     def log_episode(task, thread_id, reward, length, measures):
         with run.lock:
@@ -1040,14 +1035,18 @@ def train(config, make_env=None, resume_state=None):
                                  length=length, **measures))
             csv_file.flush()
             run.recent[task].append(reward)
+            for name, value in (dict(reward=reward, length=length, **measures).items() if board else ()):
+                board[f"task-{task}"].add_scalar(name, value, run.counters[task])
 
-    history = collections.deque([(started, run.counters["T"])], maxlen=ETA_WINDOW // STATUS_SECONDS + 1)
+    history = collections.deque([(started, run.counters["T"])], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
     clock = {"checkpoint": started}
 
     def on_tick():
         now = time.time()
         if now - history[-1][0] >= STATUS_SECONDS:
-            line, point = status_line(run, started, history)
+            line, point, curves = status_line(run, started, history)
+            for tag, value in (curves.items() if board else ()):
+                board["run"].add_scalar(tag, value, point[1])
             history.append(point)
             print(line, flush=True)
         if now - clock["checkpoint"] >= CHECKPOINT_SECONDS:
@@ -1065,6 +1064,8 @@ def train(config, make_env=None, resume_state=None):
             run_workers(run, on_tick)
         finally:
             csv_file.close()
+            for curves in (board or {}).values():
+                curves.close()
             path = save_checkpoint(run)
             SIGNALS.written = True
         line = status_line(run, started, [(started, start_T)])[0]
@@ -1075,6 +1076,16 @@ def train(config, make_env=None, resume_state=None):
     if run.errors:
         raise RuntimeError("; ".join(run.errors))
     return dict(run.counters), run
+
+
+def live_curves(run, resume_state):
+    """--tensorboard: the run's curves in RUN/tensorboard/, a writer a task (by T_i) and one for the run (by T); a
+    resumed run hides what its last trainer wrote after the checkpoint (which a resume plays again)."""
+    from torch.utils.tensorboard import SummaryWriter     # optional: only --tensorboard needs it
+    start = (resume_state or {}).get("counters")
+    return {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
+                                purge_step=start[counter] + 1 if start else None)
+            for name, counter in [("run", "T")] + [(f"task-{t}", t) for t in run.config["tasks"]]}
 
 
 # ---------------------------------------------------------------------------
@@ -1341,9 +1352,8 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         fail("no finished episodes in those runs to plot")
     if os.path.exists(out):
         fail(f"{out} exists; choose another --out for the plot")
-    import matplotlib                                   # optional: only --plot needs it
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    os.environ["MPLBACKEND"] = "Agg"                    # files only, no screen
+    import matplotlib.pyplot as plt                     # optional: only --plot needs it (parse_args checked it)
     cols = min(2, len(groups))
     rows = (len(groups) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
@@ -1462,7 +1472,7 @@ def parse_args(argv):
                              "reward times SCALE (default 1); pickups: items are rises of health or bullets, "
                              "each paying REWARD; repeatable")
     parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS}); with --eval, "
-                                                             f"games played at once (default {EVAL_THREADS})")
+                                                             f"games played at once (default {CORES}, the cores)")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
                                                            f"(default {DEFAULT_STEPS})")
     parser.add_argument("--seed", type=non_negative_int, help="seed of the weights, games, action sampling and, with "
@@ -1481,6 +1491,8 @@ def parse_args(argv):
     parser.add_argument("--out", help="file for --plot (PNG) or --eval (CSV, default evaluation.csv)")
     parser.add_argument("--record", metavar="FILE.webp", help="with --eval of one checkpoint: also write the "
                                                               "episodes played as an animated WebP")
+    parser.add_argument("--tensorboard", action="store_true", help="also write the run's curves to RUN/tensorboard/ "
+                                                                   "(needs the tensorboard package)")
     parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS",
                         help="measure throughput: env, act, train with 1 thread, train")
     args = parser.parse_args(argv)
@@ -1495,13 +1507,23 @@ def parse_args(argv):
             fail(f"--record writes an animated WebP; name it FILE.webp, not {args.record!r}")
         if os.path.exists(args.record):
             fail(f"{args.record} exists; choose another --record file")
-        try:                      # optional; checked here so that a missing one stops before any game starts
-            from PIL import features
-        except ImportError:
-            fail("--record needs pillow: pip install pillow")
-        if not features.check("webp"):
+        if not optional("PIL.features", "--record", "pillow").check("webp"):
             fail("--record needs a pillow built with WebP (the PyPI wheels are)")
+    if args.tensorboard and (args.eval or args.plot or args.benchmark):
+        fail("--tensorboard goes with a training run or --resume")
+    if args.tensorboard:
+        optional("torch.utils.tensorboard", "--tensorboard", "tensorboard")
+    if args.plot:
+        optional("matplotlib", "--plot", "matplotlib")
     return args
+
+
+def optional(module, option, package):
+    """An optional package, imported now, so that a missing one stops with one line before any game starts."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        fail(f"{option} needs {package}: pip install {package}")
 
 
 def parse_tasks(target, subtasks_text, n_threads):
@@ -1585,7 +1607,7 @@ def make_config(args):
                 medkit_bonus={t: 0 if args.map_rewards else TASKS[t].get("medkit_bonus", 0) for t in tasks},
                 gamma=GAMMA, rmsprop_alpha=RMS_ALPHA, rmsprop_eps=RMS_EPS, beta=BETA, t_max=T_MAX,
                 frame_skip=FRAME_SKIP, frame_stack=FRAME_STACK, input=[HEIGHT, WIDTH], grad_clip=GRAD_CLIP,
-                reward_scale={t: TASKS[t]["reward_scale"] for t in tasks},
+                reward_scale={t: TASKS[t]["reward_scale"] for t in tasks}, tensorboard=args.tensorboard,
                 task_defs={t: d for t, d in definitions.items() if t in tasks})
 
 
@@ -1616,6 +1638,7 @@ def resume_config(args):
         config["steps"] = args.steps
         config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
         config["schedules"] = continued(reached, state["counters"], schedules(config))
+    config["tensorboard"] = config.get("tensorboard", False) or args.tensorboard   # on, once asked for
     config["resumes"] = config.get("resumes", 0) + 1
     config["run_dir"] = args.resume
     return config, state
@@ -1660,27 +1683,24 @@ def main(argv=None):
     global ENGINE_CLEANER
     if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
-    if args.eval:
-        try:
-            evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
-                             eval_out, args.record, args.threads or EVAL_THREADS)
-        except RuntimeError as error:
-            print(f"msc_a3c.py: evaluation stopped: {error}", file=sys.stderr, flush=True)
-            return 1
-        return 0
-    if args.benchmark:
-        benchmark(config, args.benchmark)
-        return 0
-    with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
-          f"eta^p={config['lr_perception']:.2e}  "
-          + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
-          + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
     try:
+        if args.eval:
+            evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
+                             eval_out, args.record, args.threads or CORES)
+            return 0
+        if args.benchmark:
+            benchmark(config, args.benchmark)
+            return 0
+        with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
+            json.dump(config, f, indent=2)
+        print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
+              f"eta^p={config['lr_perception']:.2e}  "
+              + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
+              + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
         train(config, resume_state=state)
-    except (RuntimeError, OSError) as error:
-        print(f"msc_a3c.py: run stopped: {getattr(error, 'strerror', None) or error}", file=sys.stderr, flush=True)
+    except (RuntimeError, OSError) as error:            # a worker's error, a full disk: one line
+        what = "evaluation" if args.eval else "run"
+        print(f"msc_a3c.py: {what} stopped: {getattr(error, 'strerror', None) or error}", file=sys.stderr, flush=True)
         return 1
     return 128 + SIGNALS.first if SIGNALS.first else 0
 

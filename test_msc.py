@@ -1220,9 +1220,12 @@ def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monk
                                                        "--threads", "2"])), CueEnv)
     run.counters.update(T=500, s=500)
     # 300 steps in the last 60 s (5/s): 1500 left take 300 s; the last 10 s ran at 50/10 = 5 steps/s too
-    line, point = msc.status_line(run, 900.0, [(940.0, 200), (990.0, 450)])
+    line, point, curves = msc.status_line(run, 900.0, [(940.0, 200), (990.0, 450)])
     assert point == (1000.0, 500)
     assert "T=500 25.0% 5m00s left 5 steps/s 20 frames/s" in line, line
+    # the same numbers as curves (--tensorboard): the rates at a quarter of the 2,000 steps, by hand
+    assert curves == pytest.approx({"agent steps per s": 5.0, "learning rate/perception": 1e-3 - 0.25 * 9e-4,
+                                    "learning rate/s": 1e-2 - 0.25 * 9.9e-3})
     assert msc.duration(3725) == "1h02m" and msc.duration(59.6) == "1m00s" and msc.duration(42) == "42s"
 
 
@@ -1945,7 +1948,7 @@ def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_an
 
 def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(tmp_path):
     import fcntl
-    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:2000:1", "THREADS": "2"}
+    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:300:1", "THREADS": "2"}
     command = experiments("--list", env=settings).stdout.splitlines()[0]
     run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=300,   # noqa: E731
                                  env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep
@@ -1975,3 +1978,49 @@ def test_slurm_runs_a_two_row_array_to_finished_rows(tmp_path):
                             env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]))
     assert result.returncode == 0 and "finished rows: 2 of 2" in result.stdout, result.stdout + result.stderr
     assert "slurm_selftest.sh: passed" in result.stdout
+
+
+def test_tensorboard_curves_are_the_episodes_and_status_lines_and_a_resume_goes_on_without_repeats(tmp_path,
+                                                                                                 monkeypatch):
+    EventAccumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator").EventAccumulator
+    monkeypatch.setattr(msc, "STATUS_SECONDS", 0.5)
+    monkeypatch.setattr(msc, "training_games", lambda config: CueEnv)
+    run_dir = tmp_path / "board"
+    assert msc.main(["--target", "c", "--subtasks", "s", "--threads", "2", "--steps", "300", "--tensorboard",
+                     "--run-dir", str(run_dir)]) == 0
+    first = torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]
+    from torch.utils.tensorboard import SummaryWriter
+    with SummaryWriter(run_dir / "tensorboard" / "task-c") as crashed:   # what a trainer killed after its
+        crashed.add_scalar("reward", 999.0, first["c"] + 5)              # checkpoint would have written
+    assert msc.main(["--resume", str(run_dir), "--steps", "600"]) == 0    # the same curves, on
+
+    def scalars(name, tag):
+        board = EventAccumulator(str(run_dir / "tensorboard" / name))
+        board.Reload()
+        return [(e.step, e.value) for e in board.Scalars(tag)]
+
+    rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    for task in ("c", "s"):                      # every episode at its T_i: the rewards of episodes.csv, once each
+        mine = [r for r in rows if r["task"] == task]
+        assert len(mine) > 40 and [s for s, _ in scalars(f"task-{task}", "reward")] == [int(r["T_i"]) for r in mine]
+        assert [v for _, v in scalars(f"task-{task}", "reward")] == pytest.approx([float(r["reward"]) for r in mine])
+        assert [v for _, v in scalars(f"task-{task}", "length")] == [8.0] * len(mine)
+        for measure in msc.TASKS[task]["measures"]:   # c: health and medkits; s: kills
+            assert [v for _, v in scalars(f"task-{task}", measure)] == [float(r[measure]) for r in mine]
+    speed = scalars("run", "agent steps per s")
+    steps = [s for s, _ in speed]
+    assert len(speed) >= 2 and steps == sorted(steps) and all(v > 0 for _, v in speed)
+    config = json.load(open(run_dir / "config.json"))
+    before = [(step, value) for step, value in scalars("run", "learning rate/perception") if step <= first["T"]]
+    assert before and all(value == pytest.approx(max(1e-4, 1e-3 - 9e-4 * step / 600)) for step, value in before)
+    assert all(0.9999e-4 <= v <= 1e-2 for name in ("c", "s") for _, v in scalars("run", f"learning rate/{name}"))
+    assert config["tensorboard"] is True and config["resumes"] == 1
+
+
+def test_tensorboard_without_the_package_is_one_line_before_any_game(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)        # as if it were not installed
+    with pytest.raises(SystemExit) as exit_:
+        msc.main(["--target", "s", "--subtasks", "none", "--tensorboard", "--run-dir", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip()
+    assert exit_.value.code == 2 and err == "msc_a3c.py: error: --tensorboard needs tensorboard: pip install tensorboard"
+    assert not (tmp_path / "r").exists()
