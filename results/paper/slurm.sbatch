@@ -17,8 +17,8 @@
 #SBATCH --time=08:00:00
 #SBATCH --signal=TERM@120
 #SBATCH --output=slurm-%A_%a.log
-# --cpus-per-task: the trainer's threads (THREADS, default 16); --time: a 4 M joint row, the grid's longest,
-# took 145-179 min on 2 cores here; on 16 cores it needs far less (about 600 agent steps/s a core).
+# --cpus-per-task: the trainer's threads (THREADS, default 16; pass the row's, as README's command does);
+# --time: a 4 M joint row, the grid's longest (its wall time on 2 cores: results/table1/README.md), fits.
 set -euo pipefail
 cd "${SLURM_SUBMIT_DIR:-.}"
 exec bash experiments.sh --row "${SLURM_ARRAY_TASK_ID:?submit with sbatch --array}"
