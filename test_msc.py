@@ -1,7 +1,7 @@
 """Tests for msc_a3c.py and the Battle map: hand-computed numbers, a learning test on a tiny
 environment, real ViZDoom runs, and the faults a long run must survive.
 
-    python -m pytest -q test_msc.py
+    python -m pytest -q -n 2 test_msc.py      # two at once (pytest-xdist); each test has a deadline (pytest-timeout)
 """
 import collections
 import contextlib
