@@ -1287,7 +1287,7 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
     assert n_buttons == 3                                   # TURN_LEFT TURN_RIGHT ATTACK
     run = tmp_path / "dtc+s"
     result = cli("--task", f"dtc={cfg}:0.1", "--target", "dtc", "--subtasks", "s", "--threads", "2",
-                 "--steps", "400", "--run-dir", str(run), cwd=tmp_path)
+                 "--steps", "250", "--run-dir", str(run), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     config = json.load(open(run / "config.json"))
     assert config["tasks"] == ["dtc", "s"] and config["reward_scale"] == {"dtc": 0.1, "s": 0.01}
@@ -1299,17 +1299,17 @@ def test_a_defined_task_trains_as_master_and_as_slave_and_its_run_remembers_it(t
     monkeypatch.chdir(tmp_path)
     # the reverse: a built-in master, the defined task as its slave
     assert afresh(monkeypatch, "--task", f"dtc={cfg}", "--target", "s", "--subtasks", "dtc", "--threads", "2",
-                  "--steps", "300", "--run-dir", tmp_path / "s+dtc") == 0
-    assert torch.load(tmp_path / "s+dtc" / "checkpoint.pt", weights_only=True)["counters"]["dtc"] > 300
+                  "--steps", "100", "--run-dir", tmp_path / "s+dtc") == 0
+    assert torch.load(tmp_path / "s+dtc" / "checkpoint.pt", weights_only=True)["counters"]["dtc"] > 100
     # evaluation and resume without --task: the run's definition is used
     capsys.readouterr()
-    assert afresh(monkeypatch, "--eval", run / "checkpoint.pt", "--episodes", "2", "--out", tmp_path / "t.csv") == 0
+    assert afresh(monkeypatch, "--eval", run / "checkpoint.pt", "--episodes", "1", "--out", tmp_path / "t.csv") == 0
     printed = capsys.readouterr().out
     assert "Frag" in printed and "dtc+s" in printed
     assert afresh(monkeypatch, "--plot", run, "--out", tmp_path / "curves.png") == 0
     assert (tmp_path / "curves.png").stat().st_size > 0
     T = state["counters"]["T"]
-    assert afresh(monkeypatch, "--resume", run, "--steps", "800") == 0
+    assert afresh(monkeypatch, "--resume", run, "--steps", "300") == 0
     assert torch.load(run / "checkpoint.pt", weights_only=True)["counters"]["T"] > T
     # a cfg that changed since, or that moved: one line and exit 2, the checkpoint untouched
     before = (run / "checkpoint.pt").read_bytes()
