@@ -600,7 +600,7 @@ def training_games(config):
 def engine_pid(instance_id):
     """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
     helper thread of ViZDoom's, so every thread's children are searched), or None."""
-    for thread in os.listdir(f"/proc/{os.getpid()}/task"):
+    for thread in os.listdir(f"/proc/{os.getpid()}/task") if os.path.isdir("/proc") else ():   # Linux only
         pids = []
         with contextlib.suppress(OSError), open(f"/proc/{os.getpid()}/task/{thread}/children") as f:
             pids = f.read().split()
