@@ -369,8 +369,7 @@ def compiled(fn):
     """fn as TorchScript, whose whole body runs in C++ without holding Python's GIL; fn itself (the same
     operations, run by Python) where this torch has no TorchScript or cannot compile it (results/throughput.md)."""
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")                   # TorchScript is deprecated in torch 2.x
+        with warnings.catch_warnings(action="ignore"):       # TorchScript is deprecated in torch 2.x
             return torch.jit.script(fn)
     except Exception:                                         # noqa: BLE001 - any failure: the eager twin
         return fn
@@ -924,9 +923,8 @@ def replace(run, thread_id, game):
 def watch_engines(run, workers, seen):
     """Replace the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
     thread -> (call, ticks in it)."""
-    # An engine killed while it held its message queue's lock leaves the game's call waiting for that lock for
-    # good (ViZDoom 1.3.2 raises nothing; results/robustness.md). Such a thread cannot be woken, so the watchdog
-    # kills the engine (if alive) and leaves the thread behind, with a new rollout slot in place of any it holds.
+    # A game whose engine was killed holding its message queue's lock waits for good (ViZDoom 1.3.2 raises nothing;
+    # results/robustness.md): its engine is killed and its thread left, a new rollout slot in place of any it holds.
     stopping = run.stop.is_set()
     limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
@@ -948,24 +946,22 @@ def watch_engines(run, workers, seen):
         game.kill()
 
 
-def start_worker(run, thread_id, replaced=False):
-    """A worker thread, started."""
-    thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
-                              name=f"worker-{thread_id}-{run.threads[thread_id]}")
-    thread.start()
-    return thread
-
-
 def run_workers(run, on_tick=None):
     """Start a worker per thread, and until all have stopped: watch their engines, start a worker in place of each
     one replaced, and call on_tick every TICK_SECONDS (a thread left behind by watch_engines is not waited for)."""
+    def start_worker(thread_id, replaced=False):
+        thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
+                                  name=f"worker-{thread_id}-{run.threads[thread_id]}")
+        thread.start()
+        return thread
+
     limit_malloc_arenas()
-    workers, seen = {i: start_worker(run, i) for i in range(len(run.threads))}, {}
+    workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
     try:
         while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement first
             while run.replace:
                 thread_id = run.replace.popleft()
-                workers[thread_id] = start_worker(run, thread_id, replaced=True)
+                workers[thread_id] = start_worker(thread_id, replaced=True)
             time.sleep(TICK_SECONDS)
             watch_engines(run, workers, seen)
             if on_tick:
@@ -996,8 +992,10 @@ def status_line(run, started, history):
     window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
     left = max(run.total_steps - T, 0)
     eta = duration(left / window_rate) if window_rate > 0 else "?"
+    with open("/proc/self/statm") as f:                   # resident memory now (Linux)
+        rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
     parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
-             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={resident_mb():.0f}MB"]
+             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={rss:.0f}MB"]
     curves = {"agent steps per s": rate}
     for name, schedule in run.schedules.items():          # eta^p with T, each eta_i^d with its T_i
         curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
@@ -1010,17 +1008,10 @@ def status_line(run, started, history):
     return " | ".join(parts), (now, T), curves
 
 
-def resident_mb():
-    """This process's resident memory now (Linux), for the status line."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
-
-
 def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = new_run(config, make_env or training_games(config), resume_state)
-    csv_path = os.path.join(run.dir, "episodes.csv")
-    csv_file = open(csv_path, "a", newline="")
+    csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
         writer.writeheader()
@@ -1159,21 +1150,15 @@ def load_checkpoint(path):
 # ---------------------------------------------------------------------------
 # 4.5 Evaluation: play a trained agent on its target task
 # ---------------------------------------------------------------------------
-def eval_games(episodes, threads, record):
-    """Games played at once: `threads`, fewer for fewer episodes, one for --record (its episodes in order)."""
-    return 1 if record is not None else max(1, min(threads, episodes))
-
-
 def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
     """The checkpoint's target task played for `episodes` episodes on `threads` games at once, each episode with
     its own seed (any number of threads plays the same ones) -> number, seed, reward, length and measures of each."""
-    # record: a list that receives (screen, episode, step, reward so far, measures) for every screen the agent
-    # saw (one thread).
+    # record: a list receiving (screen, episode, step, reward so far, measures) of every screen seen (one game).
     task = state["config"]["target"]
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
-    run = new_workers([task] * eval_games(episodes, threads, record), play_episodes, make_env or DoomTask, seed)
+    run = new_workers([task] * threads, play_episodes, make_env or DoomTask, seed)
     run.net, run.record, run.results, run.claims = local.net, record, [None] * episodes, {}
     run.queue = collections.deque(range(episodes))
     run_workers(run)
@@ -1240,8 +1225,9 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
                                        if m in TASKS[task]["measures"]]
     label = {m: "Frag" if m == "kills" else m.title() for m in measures}
     rows, played, screens = [], [], None if record is None else []
+    games = 1 if record is not None else min(threads, episodes)   # --record: one game, its episodes in order
     for path, state in zip(paths, states):
-        results = evaluate(state, episodes, seed, record=screens, threads=threads)
+        results = evaluate(state, episodes, seed, record=screens, threads=games)
         row = {"checkpoint": path, "target": task, "subtasks": "+".join(state["config"]["subtasks"]) or "none",
                "steps": state["counters"]["T"], "episodes": episodes}
         played += [{"checkpoint": path, "episode": r["episode"], "seed": r["seed"], **{m: r[m] for m in measures}}
@@ -1251,7 +1237,7 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
         rows.append(row)
     print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, "
-          f"{eval_games(episodes, threads, record)} games at once")
+          f"{games} games at once")
     print(f"{'agent, run folder, T':60s} " + " ".join(f"{label[m]:>17s}" for m in measures))
     for row in rows:
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
@@ -1473,28 +1459,22 @@ def parse_args(argv):
                              "each paying REWARD; repeatable")
     parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS}); with --eval, "
                                                              f"games played at once (default {CORES}, the cores)")
-    parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold in agent steps "
-                                                           f"(default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=non_negative_int, help="seed of the weights, games, action sampling and, with "
-                                                  "--lr-sample, the rates (default 1)")
+    parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold (default {DEFAULT_STEPS})")
+    parser.add_argument("--seed", type=non_negative_int, help="of weights, games, actions, sampled rates (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
     parser.add_argument("--lr-perception", type=positive_float, help=f"initial eta^p (default {LR_PERCEPTION:g})")
     parser.add_argument("--lr-heads", type=positive_float, help=f"initial eta_i^d of every head (default {LR_HEADS:g})")
     parser.add_argument("--lr-sample", action="store_true", help="the paper's rates: draw each one not given from "
                                                                  f"LogUniform({LR_LOW:g}, {LR_HIGH:g}) with the seed")
-    parser.add_argument("--map-rewards", action="store_true", help="c and cn: the map's reward only, "
-                                                                   "without the medkit bonus")
+    parser.add_argument("--map-rewards", action="store_true", help="c and cn: the map's reward, no medkit bonus")
     parser.add_argument("--eval", nargs="+", metavar="CHECKPOINT", help="play trained agents (Table 1)")
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per agent for --eval")
     parser.add_argument("--plot", nargs="+", metavar="RUN_DIR", help="draw learning curves (Figures 4-6)")
     parser.add_argument("--out", help="file for --plot (PNG) or --eval (CSV, default evaluation.csv)")
-    parser.add_argument("--record", metavar="FILE.webp", help="with --eval of one checkpoint: also write the "
-                                                              "episodes played as an animated WebP")
-    parser.add_argument("--tensorboard", action="store_true", help="also write the run's curves to RUN/tensorboard/ "
-                                                                   "(needs the tensorboard package)")
-    parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS",
-                        help="measure throughput: env, act, train with 1 thread, train")
+    parser.add_argument("--record", metavar="FILE.webp", help="with --eval of one checkpoint: its episodes as a WebP")
+    parser.add_argument("--tensorboard", action="store_true", help="also write the run's curves to RUN/tensorboard/")
+    parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS", help="agent steps/s: env, act, train")
     args = parser.parse_args(argv)
     if sum(x is not None for x in (args.eval, args.plot, args.benchmark, args.resume)) > 1:
         fail("--eval, --plot, --benchmark and --resume are separate commands; give one")

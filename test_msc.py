@@ -1236,8 +1236,9 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     # From a fresh working folder: four engines starting at once there once raced to create ./_vizdoom/,
     # and the loser crashed the process (CI, ViZDoom 1.3.2).
     run_dir = tmp_path / "all"
-    # 2,700 steps: a Battle episode ends by 2,625 (its time limit), so every task logs one
-    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "2700",
+    # 300 steps a task: c, cn and s each end an episode by then (a random policy dies in about 96 steps in c and
+    # cn); Battle's take 2,625 (its time limit): the next test logs them
+    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "300",
                  "--run-dir", str(run_dir), "--seed", "3", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "_vizdoom").is_dir() and "Failed to create" not in result.stderr
@@ -1246,14 +1247,30 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
     assert config["lr_perception"] == 1e-3 and set(config["lr_heads"].values()) == {1e-2}   # the fixed defaults
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert all(state["counters"][t] > 2700 for t in config["tasks"])
+    assert all(state["counters"][t] > 300 for t in config["tasks"])
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
-    assert {r["task"] for r in rows} == {"battle", "c", "cn", "s"}, [r["task"] for r in rows]
+    assert {"c", "cn", "s"} <= {r["task"] for r in rows}, [r["task"] for r in rows]
     for r in rows:
-        if r["task"] == "battle":
-            assert r["kills"] != "" and r["items"] != "" and r["health"] != ""
+        if r["task"] in ("c", "cn"):
+            assert r["health"] != "" and r["medkits"] != "" and r["kills"] == ""
         if r["task"] == "s":
             assert r["kills"] in ("0.0", "1.0") and int(r["length"]) <= 2100 // msc.FRAME_SKIP
+
+
+def test_a_battle_episode_is_logged_with_its_measures(tmp_path):
+    class ShortBattle(msc.DoomTask):            # the real game, its episodes cut to 400 tics (100 agent steps)
+        def __init__(self, task, seed):
+            super().__init__(task, seed)
+            self.game.set_episode_timeout(400)
+
+    config = msc.make_config(msc.parse_args(["--target", "battle", "--subtasks", "none", "--threads", "1",
+                                             "--steps", "250", "--run-dir", str(tmp_path / "battle")]))
+    os.makedirs(config["run_dir"])
+    msc.train(config, make_env=ShortBattle)
+    rows = list(csv.DictReader(open(tmp_path / "battle" / "episodes.csv")))
+    assert len(rows) >= 2 and all(int(r["length"]) <= 100 for r in rows)
+    assert all(r["kills"] != "" and r["items"] != "" and r["health"] != "" and r["medkits"] == "" for r in rows)
+    assert [int(r["T_i"]) for r in rows] == sorted(int(r["T_i"]) for r in rows)
 
 
 def stock_task(folder, name="defend_the_center"):
