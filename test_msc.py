@@ -795,6 +795,10 @@ BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and 
     "eval table exists": (lambda d, r, m: ["--eval", os.path.join(r, "checkpoint.pt"), "--out", str(r) + "/config.json"],
                           "config.json exists; choose another --out for the evaluation table"),
     "plot without out": (lambda d, r, m: ["--plot", r], "--plot needs --out FILE.png"),
+    "plot without matplotlib": (lambda d, r, m: m.setitem(sys.modules, "matplotlib", None)
+                                or ["--plot", r, "--out", "x.png"], "--plot needs matplotlib: pip install matplotlib"),
+    "tensorboard with eval": (lambda d, r, m: ["--eval", "x.pt", "--tensorboard"],
+                              "--tensorboard goes with a training run or --resume"),
     "plot of no folder": (lambda d, r, m: ["--plot", "no/such/run", "--out", "x.png"], "not found"),
     "plot out exists": (lambda d, r, m: ["--plot", r, "--out", os.path.join(r, "config.json")],
                         "config.json exists; choose another --out for the plot"),
