@@ -1679,8 +1679,8 @@ def main(argv=None):
               + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
         train(config, resume_state=state)
     except (RuntimeError, OSError) as error:            # a worker's error, a full disk: one line
-        what = "evaluation" if args.eval else "run"
-        print(f"msc_a3c.py: {what} stopped: {getattr(error, 'strerror', None) or error}", file=sys.stderr, flush=True)
+        said = error.strerror if isinstance(error, OSError) and error.strerror and not error.filename else error
+        print(f"msc_a3c.py: {'evaluation' if args.eval else 'run'} stopped: {said}", file=sys.stderr, flush=True)
         return 1
     return 128 + SIGNALS.first if SIGNALS.first else 0
 

@@ -910,6 +910,12 @@ def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["msc_a3c.py: evaluation stopped: thread 0 (c): ValueError: a bug in the game"], err
     assert not (tmp_path / "t.csv").exists()
+    run_dir = copy_of(small_run, tmp_path, "no-config")               # an OSError of a file says which file
+    os.remove(os.path.join(run_dir, "config.json"))
+    os.mkdir(os.path.join(run_dir, "config.json"))
+    assert msc.main(["--resume", run_dir, "--steps", "400"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"msc_a3c.py: run stopped: [Errno 21] Is a directory: '{run_dir}/config.json'"], err
 
 
 # ---------------------------------------------------------------------------
