@@ -1246,9 +1246,9 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     # From a fresh working folder: four engines starting at once there once raced to create ./_vizdoom/,
     # and the loser crashed the process (CI, ViZDoom 1.3.2).
     run_dir = tmp_path / "all"
-    # 300 steps a task: c, cn and s each end an episode by then (a random policy dies in about 96 steps in c and
-    # cn); Battle's take 2,625 (its time limit): the next test logs them
-    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "300",
+    # 540 steps a task: c, cn and s each end an episode by then (Shoot's time limit is 525 steps; a random policy
+    # dies in about 96 in c and cn); Battle's take 2,625 (its time limit): the next test logs them
+    result = cli("--target", "battle", "--subtasks", "c,cn,s", "--threads", "4", "--steps", "540",
                  "--run-dir", str(run_dir), "--seed", "3", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "_vizdoom").is_dir() and "Failed to create" not in result.stderr
@@ -1257,7 +1257,7 @@ def test_real_vizdoom_run_of_every_task(tmp_path):
     assert config["tasks"] == ["battle", "c", "cn", "s"] and config["thread_tasks"] == ["battle", "c", "cn", "s"]
     assert config["lr_perception"] == 1e-3 and set(config["lr_heads"].values()) == {1e-2}   # the fixed defaults
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert all(state["counters"][t] > 300 for t in config["tasks"])
+    assert all(state["counters"][t] > 540 for t in config["tasks"])
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
     assert {"c", "cn", "s"} <= {r["task"] for r in rows}, [r["task"] for r in rows]
     for r in rows:
