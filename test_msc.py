@@ -1468,18 +1468,35 @@ def episodes_logged(run_dir):
     return 0
 
 
-def start_training(run_dir, threads="2", steps="1000000", patch=""):
+STARTED = []   # the process groups the tests start (start_training), each killed at the test's end
+
+
+@pytest.fixture(autouse=True)
+def no_process_left():
+    """Whatever a test asserts, every process group it started is killed when it ends: no trainer outlives it."""
+    yield
+    while STARTED:
+        proc = STARTED.pop()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+
+def start_training(run_dir, threads="2", steps="1000000", patch="", tasks=("s", "c"), extra=(), wait=True):
     """The command line training s with c in its own process group (as in a terminal), returned once its engines
-    are up and its first episode is logged; patch: statements run on msc_a3c before main (its settings, say)."""
-    argv = [os.path.join(HERE, "msc_a3c.py"), "--target", "s", "--subtasks", "c", "--threads", threads,
-            "--steps", steps, "--run-dir", str(run_dir)]
+    are up and its first episode is logged (wait); patch: statements run on msc_a3c before main (its settings,
+    say)."""
+    argv = [os.path.join(HERE, "msc_a3c.py"), "--target", tasks[0], "--subtasks", tasks[1], "--threads", threads,
+            "--steps", steps, "--run-dir", str(run_dir), *extra]
     if patch:
-        argv = ["-c", f"import sys; sys.path.insert(0, {HERE!r}); import msc_a3c; {patch}; "
+        argv = ["-c", f"import os, signal, sys; sys.path.insert(0, {HERE!r}); import msc_a3c; {patch}; "
                 "sys.argv = sys.argv[1:]; sys.exit(msc_a3c.main())", *argv]
     proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=HERE, start_new_session=True)
-    wait_for(lambda: len(engine_pids(proc.pid)) == int(threads) and episodes_logged(run_dir) > 0,
-             what="the trainer's engines and first episode")
+    STARTED.append(proc)
+    if wait:
+        wait_for(lambda: len(engine_pids(proc.pid)) == int(threads) and episodes_logged(run_dir) > 0,
+                 what="the trainer's engines and first episode")
     return proc
 
 
@@ -1620,6 +1637,79 @@ def test_a_second_trainer_of_a_run_is_refused_while_eval_and_plot_still_read_it(
     import fcntl
     with open(run_dir / "trainer.lock") as lock:                  # it died with its holder
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def board_episodes(run_dir, task):
+    """The (T_i, reward) of each episode in a run's TensorBoard curves of `task`, as TensorBoard reads them."""
+    EventAccumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator").EventAccumulator
+    board = EventAccumulator(str(run_dir / "tensorboard" / f"task-{task}"))
+    board.Reload()
+    return sorted((e.step, round(e.value, 3)) for e in board.Scalars("reward"))
+
+
+def csv_episodes(rows, task):
+    return sorted((int(r["T_i"]), round(float(r["reward"]), 3)) for r in rows if r["task"] == task)
+
+
+def test_a_trainer_killed_after_its_checkpoint_resumes_with_no_row_of_the_future_it_lost(tmp_path):
+    run_dir = tmp_path / "killed"
+    once = ("save = msc_a3c.save_checkpoint; msc_a3c.CHECKPOINT_SECONDS = 1; msc_a3c.save_checkpoint = "
+            "lambda run: (setattr(msc_a3c, 'CHECKPOINT_SECONDS', 1e9), save(run))[1]")   # one timed checkpoint
+    proc = start_training(run_dir, patch=once, extra=["--tensorboard"])
+    wait_for(lambda: (run_dir / "checkpoint.pt").exists(), what="the timed checkpoint")
+    T = torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["T"]
+    wait_for(lambda: sum(int(r["T"]) > T for r in csv.DictReader(open(run_dir / "episodes.csv"))) >= 3,
+             what="three episodes past the checkpoint")
+    proc.send_signal(signal.SIGKILL)                        # an out-of-memory kill, a power cut
+    proc.wait(30)
+    killed = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    counters = torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]
+    kept = [r for r in killed if int(r["T"]) <= counters["T"]]
+    lost = killed[len(kept):]
+    assert killed[:len(kept)] == kept and len(lost) >= 3 and all(int(r["T"]) > counters["T"] for r in lost)
+    steps = max(counters["s"], counters["c"]) + 300
+    result = cli("--resume", str(run_dir), "--steps", str(steps), timeout=120)
+    assert result.returncode == 0, result.stderr
+    rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    Ts = [int(r["T"]) for r in rows]
+    assert Ts == sorted(Ts), "T fell: the killed trainer's rows past its checkpoint are still there"
+    assert rows[:len(kept)] == kept and not [r for r in rows[len(kept):] if r in lost] and len(rows) > len(kept)
+    for task in ("s", "c"):                                 # TensorBoard tells the same history
+        assert board_episodes(run_dir, task) == csv_episodes(rows, task), task
+
+
+@pytest.mark.parametrize("moment, sig", [
+    ("before the folder exists", signal.SIGTERM), ("after config.json", signal.SIGTERM),
+    ("after config.json", signal.SIGKILL), ("while the networks compile", signal.SIGTERM),
+    ("while the networks compile", signal.SIGKILL), ("before the first checkpoint", signal.SIGKILL)])
+def test_a_stop_at_any_moment_of_start_up_leaves_no_folder_or_one_that_resumes(tmp_path, moment, sig):
+    run_dir = tmp_path / "early"
+    kill = f"os.kill(os.getpid(), {int(sig)})"
+    patch = {"before the folder exists": f"f = msc_a3c.make_config; msc_a3c.make_config = lambda a: (f(a), {kill})[0]",
+             "after config.json": f"f = msc_a3c.compiled_path; msc_a3c.compiled_path = lambda: ({kill}, f())[1]",
+             "while the networks compile": f"f = msc_a3c.local_network; msc_a3c.local_network = "
+                                           f"lambda t: ({kill}, f(t))[1]",
+             "before the first checkpoint": ""}[moment]
+    proc = start_training(run_dir, threads="1", tasks=("s", "none"), patch=patch, extra=["--tensorboard"],
+                          wait=moment == "before the first checkpoint")
+    if moment == "before the first checkpoint":
+        assert not (run_dir / "checkpoint.pt").exists()
+        proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (-sig, 128 + sig), err
+    assert "Traceback" not in err, err
+    if moment == "before the folder exists":
+        assert not run_dir.exists()
+        return
+    again = cli("--target", "s", "--subtasks", "none", "--threads", "1", "--run-dir", str(run_dir), timeout=60)
+    assert again.returncode == 2 and "--resume it" in again.stderr, again.stderr       # the advice it gives
+    result = cli("--resume", str(run_dir), "--steps", "40", timeout=120)              # works
+    assert result.returncode == 0, result.stderr
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["T"] > 40 and state["config"]["resumes"] == 0            # from T = 0, as never stopped
+    rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
+    assert all(int(r["T"]) <= state["counters"]["T"] for r in rows) and board_episodes(run_dir, "s") == \
+        csv_episodes(rows, "s")
 
 
 def test_a_checkpoint_that_cannot_be_written_says_why_and_keeps_the_last_good_one(tmp_path, small_run,
