@@ -359,10 +359,18 @@ ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorExc
                  vizdoom.SharedMemoryException)
 
 
+class Exit(Exception):
+    """How a command ends other than with status 0, caught once, in main: its one line (None: none) and its exit
+    status: 2 bad input, 3 a run folder being trained, 1 a run or evaluation that failed, 128 + n signal n."""
+
+    def __init__(self, message, status):
+        super().__init__(message)
+        self.message, self.status = message, status
+
+
 def fail(message, status=2):
-    """Bad input: one line on stderr and exit status 2 (3: the run is busy), before any work starts."""
-    print(f"msc_a3c.py: error: {message}", file=sys.stderr)
-    sys.exit(status)
+    """Bad input: an Exit of one line, raised before any work starts."""
+    raise Exit(f"error: {message}", status)
 
 
 def compiled(fn):
@@ -660,23 +668,40 @@ def engine_cleaner(pipe):
 # ---------------------------------------------------------------------------
 # Signals: one handler for the whole program
 # ---------------------------------------------------------------------------
-# Its state, in one place: the run being trained (train sets it), the first stop signal and when it came, and
-# whether the last run's final checkpoint is written (then there is nothing left to save).
+# Its state, in one place: the run whose threads a first signal stops (stop_on_signal sets it), the first signal
+# and when it came, and whether a stopped run's last checkpoint is written (then there is nothing left to save).
 SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
+STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping the games; no table "
+            "is written", "benchmark": "stopping the benchmark"}
 
 
 def on_signal(signum, _frame):
-    """Ctrl-C, SIGTERM: outside a run, unwind (games close) and exit 128 + signal; in one, stop with a checkpoint;
-    a repeat, or one once it is written, exits at once (the engine cleaner kills the engines)."""
-    if SIGNALS.written or SIGNALS.first is not None and time.time() - SIGNALS.at >= SAME_SIGNAL_SECONDS:
-        os._exit(128 + signum)             # a signal within SAME_SIGNAL_SECONDS is timeout(1)'s echo: one signal
+    """Ctrl-C, SIGTERM, in every command: the first stops the run's threads (training then writes its checkpoint),
+    or where no threads run unwinds the main thread (Exit); a repeat, or one once the checkpoint is written, exits
+    at once (the engine cleaner kills the engines)."""
+    now = time.time()
+    if SIGNALS.written or SIGNALS.first is not None and now - SIGNALS.at >= SAME_SIGNAL_SECONDS:
+        os._exit(128 + signum)
+    if SIGNALS.first is not None:             # within SAME_SIGNAL_SECONDS: timeout(1)'s echo of the first
+        return
+    SIGNALS.first, SIGNALS.at = signum, now
     if SIGNALS.run is None:
-        raise SystemExit(128 + signum)
-    if SIGNALS.first is None:
-        SIGNALS.first, SIGNALS.at = signum, time.time()
-        SIGNALS.run.stop.set()
-        print(f"\n{signal.Signals(signum).name}: stopping the workers and writing a checkpoint "
-              f"(again to quit at once)", file=sys.stderr, flush=True)
+        raise Exit(None, 128 + signum)
+    SIGNALS.run.stop.set()
+    print(f"\n{signal.Signals(signum).name}: {STOPPING[SIGNALS.run.kind]} (again to quit at once)",
+          file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def stop_on_signal(run):
+    """Inside it a first stop signal sets run.stop, which every thread of the run watches, and unwinds nothing."""
+    before, SIGNALS.run = SIGNALS.run, run
+    if before is None:                        # a command's first run: no signal seen yet
+        SIGNALS.first, SIGNALS.written = None, False
+    try:
+        yield
+    finally:
+        SIGNALS.run = before
 
 
 # ---------------------------------------------------------------------------
@@ -812,60 +837,86 @@ def limit_malloc_arenas(n=MALLOC_ARENAS):
         ctypes.CDLL(None).mallopt(-8, n)                 # -8 is M_ARENA_MAX
 
 
-def finite_gradient(run, thread_id, task, norm):
-    """Whether a rollout's gradient, of this norm, may be applied: a non-finite one never is, and is counted;
-    MAX_BAD_UPDATES in a row in a thread stop the run (a network that has diverged)."""
-    if math.isfinite(norm):
-        run.bad_in_a_row[thread_id] = 0
-        return True
-    run.bad_in_a_row[thread_id] += 1
-    with run.lock:
-        run.bad_updates[task] += 1
-    if run.bad_in_a_row[thread_id] >= MAX_BAD_UPDATES:
-        raise FloatingPointError(f"{run.bad_in_a_row[thread_id]} non-finite gradients in a row")
-    return False
+class Run:
+    """What the threads of a command share, made in one place, each field with who reads it: training's (a config:
+    Algorithm 1's globals), evaluation's (the agent and its episodes) and the benchmark's (a config, a loop of its
+    own) are one kind of object, so that one runner (run_workers) starts, watches and restarts all their threads."""
+
+    def __init__(self, kind, threads, body, make_env, seed, config=None, resume_state=None, net=None, episodes=0,
+                 record=None):
+        resume, tasks = resume_state or {}, config["tasks"] if config else []
+        # The runner's (run_workers, worker, start_game, replace, watch_engines): "run", "evaluation" or
+        # "benchmark"; each thread's task, the loop it runs, body(run, thread_id, task, game, generator), its games'
+        # maker and the seed its own are drawn from; what the threads hold, and the faults met.
+        self.kind, self.threads, self.body, self.make_env, self.seed = kind, threads, body, make_env, seed
+        self.rng_states = resume.get("rng_states", {})     # --resume: each thread's action sampling goes on
+        self.lock, self.stop, self.errors = threading.Lock(), threading.Event(), []
+        self.games, self.generators, self.ready = {}, {}, 0   # by thread; ready: games started (the benchmark)
+        self.restarts, self.replace = collections.Counter(), collections.deque()   # by task; threads to start
+        # Algorithm 1's globals (actor_learner's contract), from a config: theta^p and each theta_i^d as flat
+        # vectors, their RMSProp, T and each T_i, Threshold_i and the rates' schedules; a copy theta' per slot.
+        self.config, self.tasks, self.dir = config, tasks, config and config["run_dir"]
+        if config:
+            torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
+        self.shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})) if config else {}
+        self.optimizers = {name: SharedRMSProp(flat) for name, flat in self.shared.items()}
+        self.counters = {"T": 0, **{t: 0 for t in tasks}}
+        for name, flat in self.shared.items() if resume else ():
+            flat.copy_(resume["params"][name])
+            self.optimizers[name].g.copy_(resume["rmsprop_g"][name])
+        self.counters.update(resume.get("counters", {}))
+        self.thresholds = config["thresholds"] if config else {}
+        self.total_steps = sum(self.thresholds.values())      # status_line
+        self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
+        n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads)) if config else 0
+        self.slots, self.local = RolloutSlots(n_slots), [local_network(tasks) for _ in range(n_slots)]
+        # The machinery around them: finite_gradient's counts, log_episode's files (train opens them: episodes.csv,
+        # its writer, the TensorBoard writers) and the status line's recent rewards; the wall time across resumes;
+        # the signal that stopped the run before its thresholds (main's exit status).
+        self.bad_updates, self.bad_in_a_row = collections.Counter(), collections.Counter()
+        self.log, self.recent = None, {t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks}
+        self.started, self.stopped = time.time() - resume.get("elapsed", 0.0), None
+        # Evaluation's (play_episodes): the agent's network, the episodes not yet played and those being played
+        # (thread -> episode), each one's outcome, and the screens seen (--record) or None.
+        self.net, self.queue, self.claims = net, collections.deque(range(episodes)), {}
+        self.results, self.record = [None] * episodes, record
+
+    def finite_gradient(self, thread_id, task, norm):
+        """Whether a rollout's gradient, of this norm, may be applied: a non-finite one never is, and is counted;
+        MAX_BAD_UPDATES in a row in a thread stop the run (a network that has diverged)."""
+        if math.isfinite(norm):
+            self.bad_in_a_row[thread_id] = 0
+            return True
+        self.bad_in_a_row[thread_id] += 1
+        with self.lock:
+            self.bad_updates[task] += 1
+        if self.bad_in_a_row[thread_id] >= MAX_BAD_UPDATES:
+            raise FloatingPointError(f"{self.bad_in_a_row[thread_id]} non-finite gradients in a row")
+        return False
+
+    def log_episode(self, task, thread_id, reward, length, measures):
+        """An episode's row in episodes.csv and its TensorBoard curves while train holds them open (a thread that
+        watch_engines left behind and that wakes later writes nothing), and its reward in the status line's mean."""
+        with self.lock:
+            self.recent[task].append(reward)
+            if self.log is not None:
+                csv_file, writer, board = self.log
+                writer.writerow(dict(wall_time=f"{time.time() - self.started:.1f}", task=task, thread=thread_id,
+                                     T=self.counters["T"], T_i=self.counters[task], reward=f"{reward:.4g}",
+                                     length=length, **measures))
+                csv_file.flush()
+                board_episode(board, task, self.counters[task], dict(reward=reward, length=length, **measures))
 
 
-def new_run(config, make_env, resume_state=None, threads=None, body=actor_learner):
-    """Everything the workers share: weights, RMSProp, counters, locks, logs (Algorithm 1's globals)."""
-    tasks = config["tasks"]
-    torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
-    shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks}))
-    optimizers = {name: SharedRMSProp(flat) for name, flat in shared.items()}
-    counters = {"T": 0, **{t: 0 for t in tasks}}
-    if resume_state is not None:
-        for name, flat in shared.items():
-            flat.copy_(resume_state["params"][name])
-            optimizers[name].g.copy_(resume_state["rmsprop_g"][name])
-        counters.update(resume_state["counters"])
+def new_run(config, make_env, resume_state=None, threads=None, body=actor_learner, kind="run"):
+    """A training run (or the benchmark's) from its config, and from a checkpoint's state on --resume."""
     seed = config["seed"] * 1000 + 1000003 * config["resumes"]        # a worker adds its thread's number
-    run = new_workers(threads or config["thread_tasks"], body, make_env, seed, (resume_state or {}).get("rng_states"),
-                      CORES + ROLLOUT_SLOTS_OVER_CORES, tasks)
-    run.__dict__.update(
-        config=config, dir=config["run_dir"], shared=shared, optimizers=optimizers, counters=counters,
-        thresholds=config["thresholds"], total_steps=sum(config["thresholds"].values()),
-        schedules=config.get("schedules") or schedules(config),     # kept in config by a resume with --steps
-        recent={t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks},
-        bad_updates=collections.Counter(), bad_in_a_row=collections.Counter(),
-        log_episode=lambda *a: None, started=time.time())
-    run.finite_gradient = functools.partial(finite_gradient, run)
-    return run
+    return Run(kind, threads or config["thread_tasks"], body, make_env, seed, config, resume_state)
 
 
 # ---------------------------------------------------------------------------
 # Threads: one runner for training, evaluation and the benchmark, which watches and restarts them
 # ---------------------------------------------------------------------------
-def new_workers(threads, body, make_env, seed, rng_states=None, slots=0, tasks=()):
-    """What the thread runner needs: each thread's task and the loop it runs, body(run, thread_id, task, game,
-    generator), its game, seeds and faults, the stop; `slots` rollout slots, each with a copy theta' of `tasks`."""
-    slots = min(slots, len(threads))
-    return types.SimpleNamespace(
-        threads=threads, body=body, make_env=make_env, seed=seed, rng_states=rng_states or {}, tasks=tasks,
-        lock=threading.Lock(), stop=threading.Event(), errors=[], games={}, generators={}, ready=0,
-        restarts=collections.Counter(), replace=collections.deque(),
-        slots=RolloutSlots(slots), local=[local_network(tasks) for _ in range(slots)])
-
-
 def start_game(run, task, seed):
     """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
     for attempt in range(1, MAX_GAME_STARTS + 1):
@@ -948,7 +999,8 @@ def watch_engines(run, workers, seen):
 
 def run_workers(run, on_tick=None):
     """Start a worker per thread, and until all have stopped: watch their engines, start a worker in place of each
-    one replaced, and call on_tick every TICK_SECONDS (a thread left behind by watch_engines is not waited for)."""
+    one replaced, and call on_tick every TICK_SECONDS (a thread left behind by watch_engines is not waited for).
+    Then the run's ending, raised here once: a worker's error, or (but for training, which saves) a signal."""
     def start_worker(thread_id, replaced=False):
         thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
                                   name=f"worker-{thread_id}-{run.threads[thread_id]}")
@@ -956,21 +1008,26 @@ def run_workers(run, on_tick=None):
         return thread
 
     limit_malloc_arenas()
-    workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
-    try:
-        while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement first
-            while run.replace:
-                thread_id = run.replace.popleft()
-                workers[thread_id] = start_worker(thread_id, replaced=True)
-            time.sleep(TICK_SECONDS)
-            watch_engines(run, workers, seen)
-            if on_tick:
-                on_tick()
-    finally:
-        run.stop.set()
-        while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
-            time.sleep(TICK_SECONDS)
-            watch_engines(run, workers, seen)
+    with stop_on_signal(run):
+        workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
+        try:
+            while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement
+                while run.replace:
+                    thread_id = run.replace.popleft()
+                    workers[thread_id] = start_worker(thread_id, replaced=True)
+                time.sleep(TICK_SECONDS)
+                watch_engines(run, workers, seen)
+                if on_tick:
+                    on_tick()
+        finally:
+            run.stop.set()
+            while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
+                time.sleep(TICK_SECONDS)
+                watch_engines(run, workers, seen)
+    if run.errors:
+        raise Exit(f"error: the {run.kind} stopped: {'; '.join(run.errors)}", 1)
+    if SIGNALS.first and run.kind != "run":
+        raise Exit(None, 128 + SIGNALS.first)
 
 
 def duration(seconds):
@@ -992,10 +1049,11 @@ def status_line(run, started, history):
     window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
     left = max(run.total_steps - T, 0)
     eta = duration(left / window_rate) if window_rate > 0 else "?"
-    with open("/proc/self/statm") as f:                   # resident memory now (Linux)
-        rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    rss = "?"
+    with contextlib.suppress(OSError), open("/proc/self/statm") as f:    # resident memory now (Linux only)
+        rss = f"{int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20:.0f}"
     parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
-             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={rss:.0f}MB"]
+             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={rss}MB"]
     curves = {"agent steps per s": rate}
     for name, schedule in run.schedules.items():          # eta^p with T, each eta_i^d with its T_i
         curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
@@ -1011,25 +1069,16 @@ def status_line(run, started, history):
 def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = new_run(config, make_env or training_games(config), resume_state)
+    start = dict(run.counters)                        # the checkpoint's, or zero
+    kept = cut_episodes(run.dir, start)
     csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
         writer.writeheader()
+    board = live_curves(run, start, kept) if config.get("tensorboard") else None
+    run.log = csv_file, writer, board
     started = time.time()
-    run.started = started - (resume_state or {}).get("elapsed", 0.0)   # wall time counts across resumes
-    board = live_curves(run, resume_state) if config.get("tensorboard") else None
-
-    def log_episode(task, thread_id, reward, length, measures):
-        with run.lock:
-            writer.writerow(dict(wall_time=f"{time.time() - run.started:.1f}", task=task, thread=thread_id,
-                                 T=run.counters["T"], T_i=run.counters[task], reward=f"{reward:.4g}",
-                                 length=length, **measures))
-            csv_file.flush()
-            run.recent[task].append(reward)
-            for name, value in (dict(reward=reward, length=length, **measures).items() if board else ()):
-                board[f"task-{task}"].add_scalar(name, value, run.counters[task])
-
-    history = collections.deque([(started, run.counters["T"])], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
+    history = collections.deque([(started, start["T"])], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
     clock = {"checkpoint": started}
 
     def on_tick():
@@ -1044,47 +1093,54 @@ def train(config, make_env=None, resume_state=None):
             clock["checkpoint"] = now
             try:
                 save_checkpoint(run)
-            except OSError as error:                  # the run goes on; the next timer tries again
-                print(f"msc_a3c.py: {error.strerror}", file=sys.stderr, flush=True)
+            except Exit as error:                     # the run goes on; the next timer tries again
+                print(f"msc_a3c.py: {error.message}", file=sys.stderr, flush=True)
 
-    run.log_episode = log_episode
-    start_T = run.counters["T"]
-    SIGNALS.run, SIGNALS.first, SIGNALS.written = run, None, False   # a stop signal now stops this run
-    try:
+    with stop_on_signal(run):                         # through the last checkpoint: a signal then changes nothing
         try:
             run_workers(run, on_tick)
         finally:
+            run.stopped = SIGNALS.first               # a signal during the last checkpoint: the run still finished
+            with run.lock:
+                run.log = None
             csv_file.close()
             for curves in (board or {}).values():
                 curves.close()
             path = save_checkpoint(run)
             SIGNALS.written = True
-        line = status_line(run, started, [(started, start_T)])[0]
-        print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
-        print(f"checkpoint: {path}", flush=True)
-    finally:
-        SIGNALS.run = None
-    if run.errors:
-        raise RuntimeError("; ".join(run.errors))
+    line = status_line(run, started, [(started, start["T"])])[0]
+    print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
+    print(f"checkpoint: {path}", flush=True)
     return dict(run.counters), run
 
 
-def live_curves(run, resume_state):
-    """--tensorboard: the run's curves in RUN/tensorboard/, a writer a task (by T_i) and one for the run (by T); a
-    resumed run hides what its last trainer wrote after the checkpoint (which a resume plays again)."""
+def live_curves(run, start, kept):
+    """--tensorboard: the run's curves in RUN/tensorboard/, a writer a task (by T_i) and one for the run (by T); from
+    the checkpoint's counters on, what an earlier trainer wrote is hidden (purge_step) and the kept episodes at those
+    counters written again, so that the curves show episodes.csv's episodes, once each."""
     from torch.utils.tensorboard import SummaryWriter     # optional: only --tensorboard needs it
-    start = (resume_state or {}).get("counters")
-    return {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
-                                purge_step=start[counter] + 1 if start else None)
-            for name, counter in [("run", "T")] + [(f"task-{t}", t) for t in run.config["tasks"]]}
+    board = {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
+                                 purge_step=start[counter])
+             for name, counter in [("run", "T")] + [(f"task-{t}", t) for t in run.tasks]}
+    for row in kept:
+        if int(row["T_i"]) == start[row["task"]]:
+            values = {k: float(v) for k, v in row.items() if k not in CSV_FIELDS[:5] and v != ""}
+            board_episode(board, row["task"], start[row["task"]], values)
+    return board
+
+
+def board_episode(board, task, T_i, values):
+    """An episode's reward, length and measures on its task's TensorBoard curves at T_i (no board: nothing)."""
+    for name, value in (values.items() if board else ()):
+        board[f"task-{task}"].add_scalar(name, value, T_i)
 
 
 # ---------------------------------------------------------------------------
 # Checkpoints and the run folder
 # ---------------------------------------------------------------------------
 def save_checkpoint(run):
-    """Model, RMSProp statistics, counters and RNG states, written whole to a temporary file and renamed; an
-    OSError of one line if it cannot be written (the last good checkpoint is kept)."""
+    """Model, RMSProp statistics, counters and RNG states, written whole (write_whole), with the TensorBoard curves up
+    to its counters flushed; an Exit of one line if it cannot be written (the last good checkpoint is kept)."""
     with run.lock:
         counters = dict(run.counters)
     state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
@@ -1093,17 +1149,47 @@ def save_checkpoint(run):
              "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
     buffer = io.BytesIO()                 # serialised first: a full disk then fails a plain write, with errno
     torch.save(state, buffer)
+    for curves in (run.log[2] or {}).values() if run.log else ():
+        curves.flush()
     path = os.path.join(run.dir, "checkpoint.pt")
     try:
-        with open(path + ".tmp", "wb") as f:
-            f.write(buffer.getbuffer())
-        os.replace(path + ".tmp", path)
+        write_whole(path, buffer.getbuffer())
     except OSError as error:
+        raise Exit(f"error: checkpoint not written in {run.dir}: {error.strerror}; the last good one is kept",
+                   1) from None
+    return path
+
+
+def write_whole(path, data):
+    """data written to path.tmp, then renamed to path: no reader ever sees half a file, and whatever stops the
+    write (a full disk, a signal) leaves no .tmp behind."""
+    try:
+        with open(path + ".tmp", "wb") as f:
+            f.write(data)
+        os.replace(path + ".tmp", path)
+    except BaseException as error:
         with contextlib.suppress(OSError):
             os.remove(path + ".tmp")
-        raise OSError(error.errno, f"checkpoint not written in {run.dir}: {error.strerror}; "
-                                   f"the last good one is kept") from None
-    return path
+        if isinstance(error, OSError):                # said of the file meant, not of its .tmp
+            raise OSError(error.errno, error.strerror, path) from None
+        raise
+
+
+def cut_episodes(run_dir, counters):
+    """episodes.csv cut back to the rows of the checkpoint's past (T at most its T), written whole, before a run
+    trains on: a trainer killed after its checkpoint logged episodes of weights that no checkpoint holds, and the
+    resumed run plays that stretch again -> the rows kept."""
+    path, at_T = os.path.join(run_dir, "episodes.csv"), CSV_FIELDS.index("T")
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="") as f:
+        lines = f.readlines()
+    keep = 1                                        # the header; a last line cut short by the kill is no row
+    while keep < len(lines) and lines[keep].endswith("\n") and int(lines[keep].split(",")[at_T]) <= counters["T"]:
+        keep += 1
+    if keep < len(lines):
+        write_whole(path, "".join(lines[:keep]).encode())
+    return list(csv.DictReader(lines[:keep]))
 
 
 def lock_run_folder(run_dir):
@@ -1158,12 +1244,9 @@ def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
-    run = new_workers([task] * threads, play_episodes, make_env or DoomTask, seed)
-    run.net, run.record, run.results, run.claims = local.net, record, [None] * episodes, {}
-    run.queue = collections.deque(range(episodes))
+    run = Run("evaluation", [task] * threads, play_episodes, make_env or DoomTask, seed, net=local.net,
+              episodes=episodes, record=record)
     run_workers(run)
-    if run.errors:
-        raise RuntimeError("; ".join(run.errors))
     return run.results
 
 
@@ -1244,11 +1327,11 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
         name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
         print(f"{name:60s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
     for path, table in ((episodes_path(out), played), (out, rows)):   # the table last: its file says "done"
-        with open(path + ".tmp", "w", newline="") as f:                  # renamed whole: never half a file
-            writer = csv.DictWriter(f, list(table[0]))
-            writer.writeheader()
-            writer.writerows(table)
-        os.replace(path + ".tmp", path)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+        write_whole(path, text.getvalue().encode())
     print(f"table: {out}; episodes: {episodes_path(out)}")
     if record is not None:
         write_recording(screens, record, task)
@@ -1291,6 +1374,19 @@ def seed_band(curves, smooth, points):
     return grid, ys.mean(0), ys.min(0), ys.max(0)
 
 
+def run_config(run_dir):
+    """A run folder's config.json, or one line (exit 2) if it cannot be read or is not a run's."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            config = json.load(f)
+        missing = sorted({"target", "subtasks", "tasks", "seed"} - set(config))
+    except (OSError, ValueError, TypeError) as error:   # json's errors are ValueErrors; TypeError: not an object
+        fail(f"{run_dir}/config.json cannot be read ({type(error).__name__}: {error})")
+    if missing:
+        fail(f"{run_dir}/config.json is not a run's config: it lacks {', '.join(missing)}")
+    return config
+
+
 def plotted(task):
     """A task's title and curve for --plot; a run's --task, which --plot does not define again, by reward."""
     return TASKS.get(task, dict(title=task, curve="reward"))
@@ -1317,15 +1413,7 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     per kind of run (target and subtasks); several seeds: their mean with a band from lowest to highest."""
     groups = {}
     for run_dir in run_dirs:
-        rows = episode_rows(run_dir)
-        try:
-            with open(os.path.join(run_dir, "config.json")) as f:
-                config = json.load(f)
-            missing = sorted({"target", "subtasks", "tasks", "seed"} - set(config))
-        except (OSError, ValueError) as error:        # json's errors are ValueErrors
-            fail(f"{run_dir}/config.json cannot be read ({type(error).__name__}: {error})")
-        if missing:
-            fail(f"{run_dir}/config.json is not a run's config: it lacks {', '.join(missing)}")
+        rows, config = episode_rows(run_dir), run_config(run_dir)
         name = config["target"] + ("+" + "+".join(config["subtasks"]) if config["subtasks"] else " (A3C)")
         if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
             name += ", map rewards"
@@ -1363,7 +1451,9 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         ax.set_ylabel(f"{what}, mean of {smooth}")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    figure = io.BytesIO()
+    fig.savefig(figure, format="png", dpi=100)
+    write_whole(out, figure.getvalue())
     print(f"plot: {out}")
 
 
@@ -1404,7 +1494,7 @@ def benchmark(config, seconds, make_env=None):
               ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
     for name, loop, threads in phases:
         run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
-                      make_env or training_games(config), threads=threads, body=loop)
+                      make_env or training_games(config), threads=threads, body=loop, kind="benchmark")
         window = {}
 
         def on_tick():
@@ -1416,8 +1506,6 @@ def benchmark(config, seconds, make_env=None):
                 run.stop.set()
 
         run_workers(run, on_tick)
-        if run.errors:
-            raise RuntimeError("; ".join(run.errors))
         results[name] = (window["T_end"] - window["T"]) / (window["end"] - window["start"])
         print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s "
               f"{results[name] * FRAME_SKIP:8.0f} frames/s", flush=True)
@@ -1602,11 +1690,17 @@ def continued(reached, counters, ends):
 
 
 def resume_config(args):
-    """The checkpointed run's config, checked against any task options given, and its checkpoint."""
+    """The run's config from its checkpoint, or (stopped before its first) from its config.json to start again from
+    T = 0, checked against the options given -> config, checkpoint (None)."""
     if args.task:
         fail("--task cannot be given with --resume; the run keeps its own task definitions")
-    state = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
-    config = dict(state["config"])
+    path = os.path.join(args.resume, "checkpoint.pt")
+    if os.path.isfile(path) or not os.path.isfile(os.path.join(args.resume, "config.json")):
+        state = load_checkpoint(path)
+        config = dict(state["config"])
+    else:
+        state, config = None, run_config(args.resume)
+        restore_tasks(config)
     if args.target is not None and args.target != config["target"] or args.subtasks is not None and \
             parse_tasks(args.target or config["target"], args.subtasks, config["threads"]) != config["subtasks"]:
         fail(f"{args.resume} trains {'+'.join(config['tasks'])}; --resume continues it with the same tasks")
@@ -1617,74 +1711,84 @@ def resume_config(args):
         reached = config.get("schedules") or schedules(config)
         config["steps"] = args.steps
         config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
-        config["schedules"] = continued(reached, state["counters"], schedules(config))
+        counters = state["counters"] if state else dict.fromkeys(["T", *config["tasks"]], 0)
+        config["schedules"] = continued(reached, counters, schedules(config))
     config["tensorboard"] = config.get("tensorboard", False) or args.tensorboard   # on, once asked for
-    config["resumes"] = config.get("resumes", 0) + 1
+    config["resumes"] = config.get("resumes", 0) + (state is not None)            # from T = 0: the same seeds
     config["run_dir"] = args.resume
     return config, state
 
 
+def new_run_folder(run_dir):
+    """A new run's folder, made and locked; one that holds only a lock (a trainer stopped as it made it) is reused."""
+    if os.path.exists(run_dir) and not (os.path.isdir(run_dir) and set(os.listdir(run_dir)) <= {"trainer.lock"}):
+        fail(f"run folder {run_dir} exists; choose another --run-dir, or --resume it")
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as error:
+        fail(f"run folder {run_dir} cannot be made ({error.strerror}); choose another --run-dir")
+    return lock_run_folder(run_dir)
+
+
 def main(argv=None):
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    """The command line: every way a command ends is said here once, 0 or an Exit's status with its one line."""
     if argv is None:                          # the command line; a caller's own handlers are left alone
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, on_signal)
+    try:
+        return command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
+    except Exit as stop:
+        if stop.message:
+            print(f"msc_a3c.py: {stop.message}", file=sys.stderr, flush=True)
+        return stop.status
+    except OSError as error:                  # a file that no check foresaw (a folder named config.json): which
+        print(f"msc_a3c.py: error: {error}", file=sys.stderr, flush=True)
+        return 1
+
+
+def command(args, command_line):
+    """The one command the arguments give: every input checked before the engines' folder is made -> 0."""
     if args.plot:
         if not args.out:
             fail("--plot needs --out FILE.png")
         plot_runs(args.plot, args.out)
         return 0
-    eval_out = args.out or "evaluation.csv"
-    if args.eval:                             # every input checked before the engines' folder is made
+    eval_out, lock = args.out or "evaluation.csv", None
+    if args.eval:
         states = evaluation_checkpoints(args.eval, eval_out)
     elif args.resume:                         # locked first: a busy run is not read half-written
-        if os.path.isfile(os.path.join(args.resume, "checkpoint.pt")):
-            lock = lock_run_folder(args.resume)
+        run_files = [os.path.join(args.resume, name) for name in ("checkpoint.pt", "config.json")]
+        lock = lock_run_folder(args.resume) if any(map(os.path.isfile, run_files)) else None
         config, state = resume_config(args)
     else:
         config, state = make_config(args), None
-        if not args.benchmark and os.path.exists(config["run_dir"]):
-            fail(f"run folder {config['run_dir']} exists; choose another --run-dir, or --resume it")
-    new_folder = not (args.eval or args.benchmark or args.resume)
-    if new_folder:
-        try:
-            os.makedirs(config["run_dir"])
-        except OSError as error:
-            fail(f"run folder {config['run_dir']} cannot be made ({error.strerror}); choose another --run-dir")
-        lock = lock_run_folder(config["run_dir"])
+        lock = None if args.benchmark else new_run_folder(config["run_dir"])
     try:
         make_engine_folder()
     except OSError as error:
-        if new_folder:                            # made just now, holding only the lock: bad input leaves nothing
+        if lock is not None and not args.resume:  # made just now, holding only the lock: bad input leaves nothing
             os.remove(lock.name)
             os.rmdir(config["run_dir"])
         fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
              f"there ({error.strerror}); run from a writable folder")
     global ENGINE_CLEANER
-    if argv is None and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
+    if command_line and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
-    try:
-        if args.eval:
-            evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
-                             eval_out, args.record, args.threads or CORES)
-            return 0
-        if args.benchmark:
-            benchmark(config, args.benchmark)
-            return 0
-        with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
-            json.dump(config, f, indent=2)
-        print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
-              f"eta^p={config['lr_perception']:.2e}  "
-              + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
-              + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
-        train(config, resume_state=state)
-    except (RuntimeError, OSError) as error:            # a worker's error, a full disk: one line
-        said = error.strerror if isinstance(error, OSError) and error.strerror and not error.filename else error
-        print(f"msc_a3c.py: {'evaluation' if args.eval else 'run'} stopped: {said}", file=sys.stderr, flush=True)
-        return 1
-    return 128 + SIGNALS.first if SIGNALS.first else 0
+    if args.eval:
+        evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
+                         eval_out, args.record, args.threads or CORES)
+        return 0
+    if args.benchmark:
+        benchmark(config, args.benchmark)
+        return 0
+    write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
+    print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
+          f"eta^p={config['lr_perception']:.2e}  "
+          + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
+          + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
+    _, run = train(config, resume_state=state)
+    return 128 + run.stopped if run.stopped else 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

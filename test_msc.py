@@ -840,10 +840,9 @@ def test_bad_input_exits_2_with_one_line_before_any_work(case, tmp_path, small_r
     argv = make(tmp_path, small_run, monkeypatch)
     monkeypatch.chdir(tmp_path)
     before = sorted(os.listdir(tmp_path))
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(argv)
+    code = msc.main(argv)
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("msc_a3c.py: error: "), err
+    assert code == 2 and len(err.splitlines()) == 1 and err.startswith("msc_a3c.py: error: "), err
     assert words in err, err
     assert sorted(os.listdir(tmp_path)) == before and not engine_pids(os.getpid())   # not even ./_vizdoom/
 
@@ -861,10 +860,9 @@ def test_bad_input_of_a_real_process_leaves_an_existing_run_dir_untouched(tmp_pa
 def test_working_folder_where_the_engine_folder_cannot_be_made_is_refused(tmp_path, monkeypatch, capsys):
     (tmp_path / "_vizdoom").write_text("a file where ViZDoom wants its folder")
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(["--target", "c", "--subtasks", "none", "--run-dir", str(tmp_path / "run")])
+    code = msc.main(["--target", "c", "--subtasks", "none", "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+    assert code == 2 and len(err.splitlines()) == 1, err
     assert "./_vizdoom/" in err and "File exists" in err
     assert sorted(os.listdir(tmp_path)) == ["_vizdoom"]          # the run folder made, locked and removed
 
@@ -876,10 +874,9 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, small_run, capsys)
     with open(path, "wb") as f:
         f.write(data[: len(data) // 2])
     for argv in (["--eval", path], ["--resume", run_dir]):
-        with pytest.raises(SystemExit) as exit_:
-            msc.main(argv)
+        code = msc.main(argv)
         err = capsys.readouterr().err.strip()
-        assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+        assert code == 2 and len(err.splitlines()) == 1, err
         assert err.startswith(f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {path} (RuntimeError: torch "
                               f"cannot read it: PytorchStreamReader failed"), err
     assert open(path, "rb").read() == data[: len(data) // 2]     # left as it was
@@ -887,10 +884,9 @@ def test_truncated_or_foreign_checkpoint_is_refused(tmp_path, small_run, capsys)
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
     torch.save({"weights": np.zeros(3)}, tmp_path / "numpy.pt")   # a pickle that needs more than tensors
     for name in ("text.pt", "numpy.pt"):
-        with pytest.raises(SystemExit) as exit_:
-            msc.main(["--eval", str(tmp_path / name)])
+        code = msc.main(["--eval", str(tmp_path / name)])
         err = capsys.readouterr().err.strip()
-        assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "weights_only" not in err, err
+        assert code == 2 and len(err.splitlines()) == 1 and "weights_only" not in err, err
         assert err == (f"msc_a3c.py: error: not a readable msc_a3c checkpoint: {tmp_path / name} "
                        f"(UnpicklingError: torch cannot read it as tensors and plain data)"), err
 
@@ -903,19 +899,19 @@ def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_
     monkeypatch.setattr(msc, "training_games", lambda config: Broken)
     assert msc.main(["--resume", copy_of(small_run, tmp_path), "--steps", "400"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("msc_a3c.py: run stopped: thread ") and err[-1].endswith(": ValueError: a bug in the game")
+    assert err[-1].startswith("msc_a3c.py: error: the run stopped: thread ") and err[-1].endswith(": ValueError: a bug in the game")
     monkeypatch.setattr(msc, "DoomTask", Broken)                 # evaluation's games
     assert msc.main(["--eval", os.path.join(small_run, "checkpoint.pt"), "--threads", "1",
                      "--out", str(tmp_path / "t.csv")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["msc_a3c.py: evaluation stopped: thread 0 (c): ValueError: a bug in the game"], err
+    assert err == ["msc_a3c.py: error: the evaluation stopped: thread 0 (c): ValueError: a bug in the game"], err
     assert not (tmp_path / "t.csv").exists()
     run_dir = copy_of(small_run, tmp_path, "no-config")               # an OSError of a file says which file
     os.remove(os.path.join(run_dir, "config.json"))
     os.mkdir(os.path.join(run_dir, "config.json"))
     assert msc.main(["--resume", run_dir, "--steps", "400"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"msc_a3c.py: run stopped: [Errno 21] Is a directory: '{run_dir}/config.json'"], err
+    assert err == [f"msc_a3c.py: error: [Errno 21] Is a directory: '{run_dir}/config.json'"], err
 
 
 # ---------------------------------------------------------------------------
@@ -926,7 +922,7 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
     start = msc.new_run(config, CueEnv).shared                    # the initial weights of the run
     real_loss = msc.a3c_loss
     monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
-    with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
+    with pytest.raises(msc.Exit, match="non-finite gradients in a row"):
         msc.train(config, make_env=CueEnv)
     state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
     for name, flat in start.items():                              # nothing was applied
@@ -944,7 +940,7 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
             raise vizdoom.ViZDoomUnexpectedExitException("engine died at start")
         return CueEnv(task, seed)
 
-    with pytest.raises(RuntimeError, match="the s game failed to start 5 times"):
+    with pytest.raises(msc.Exit, match="the s game failed to start 5 times"):
         msc.train(config, make_env=broken_engine)
     # the s thread that gave up tried five times; the other s thread stopped trying when the run stopped
     s_threads = sorted(n for name, n in starts.items() if name.endswith("-s"))
@@ -1193,9 +1189,8 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
         assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
     assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
     table = out.read_bytes()
-    with pytest.raises(SystemExit) as exit_:                       # never overwrites a table
-        msc.main(["--eval", ckpt, "--out", str(out)])
-    assert exit_.value.code == 2 and f"{out} exists" in capsys.readouterr().err and out.read_bytes() == table
+    code = msc.main(["--eval", ckpt, "--out", str(out)])                       # never overwrites a table
+    assert code == 2 and f"{out} exists" in capsys.readouterr().err and out.read_bytes() == table
     # stopped while writing the table: no half table that reads as a finished evaluation
     class StoppedWriter(csv.DictWriter):
         def writerows(self, rows):
@@ -1208,9 +1203,8 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
     assert not (tmp_path / "stopped.csv").exists()
     assert len(list(csv.DictReader(open(tmp_path / "stopped.episodes.csv")))) == 2
     os.remove(out)                                                 # nor the episodes beside it
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(["--eval", ckpt, "--out", str(out)])
-    assert exit_.value.code == 2 and f"{tmp_path / 'table.episodes.csv'} exists" in capsys.readouterr().err
+    code = msc.main(["--eval", ckpt, "--out", str(out)])
+    assert code == 2 and f"{tmp_path / 'table.episodes.csv'} exists" in capsys.readouterr().err
     png = tmp_path / "curves.png"
     assert msc.main(["--plot", config["run_dir"], "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
@@ -1302,10 +1296,9 @@ def afresh(monkeypatch, *argv):
 
 def refused(monkeypatch, capsys, *argv):
     """What afresh(argv) says: one line, exit status 2."""
-    with pytest.raises(SystemExit) as exit_:
-        afresh(monkeypatch, *argv)
+    code = afresh(monkeypatch, *argv)
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
+    assert code == 2 and len(err.splitlines()) == 1, err
     return err
 
 
@@ -1373,11 +1366,10 @@ def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, mak
     (tmp_path / "nomap.cfg").write_text("doom_scenario_path = nowhere.wad\navailable_buttons = { ATTACK }\n")
     (tmp_path / "nobuttons.cfg").write_text("doom_scenario_path = defend_the_center.wad\n")
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(["--task", make(tmp_path), "--target", "dtc", "--subtasks", "none", "--threads", "1",
-                  "--run-dir", str(tmp_path / "run")])
+    code = msc.main(["--task", make(tmp_path), "--target", "dtc", "--subtasks", "none", "--threads", "1",
+                     "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and len(err.splitlines()) == 1 and words in err, err
+    assert code == 2 and len(err.splitlines()) == 1 and words in err, err
     assert not (tmp_path / "run").exists() and not (tmp_path / "_vizdoom").exists() and not engine_pids(os.getpid())
 
 
@@ -1721,7 +1713,7 @@ def test_a_checkpoint_that_cannot_be_written_says_why_and_keeps_the_last_good_on
     monkeypatch.setattr(msc, "training_games", lambda config: CueEnv)
     assert msc.main(["--resume", run_dir, "--steps", "300"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"msc_a3c.py: run stopped: checkpoint not written in {run_dir}: No space left on device; "
+    assert err == [f"msc_a3c.py: error: checkpoint not written in {run_dir}: No space left on device; "
                    f"the last good one is kept"], err
     assert open(path, "rb").read() == good and not os.path.lexists(path + ".tmp")
     # on the timer: one line, and the run goes on to write its last checkpoint
@@ -1729,8 +1721,8 @@ def test_a_checkpoint_that_cannot_be_written_says_why_and_keeps_the_last_good_on
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 0.0)
     assert msc.main(["--resume", run_dir, "--steps", "300"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"msc_a3c.py: checkpoint not written in {run_dir}: No space left on device; the last good one "
-                   f"is kept"], err
+    assert err == [f"msc_a3c.py: error: checkpoint not written in {run_dir}: No space left on device; the last good "
+                   f"one is kept"], err
     assert torch.load(path, weights_only=True)["counters"]["c"] > 300
 
 
@@ -1922,10 +1914,10 @@ def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest(ca
         msc.restore_tasks({"task_defs": {"my_shoot": elsewhere}})          # a second checkpoint of that run
     finally:
         msc.TASKS.pop("my_shoot", None)
-    with pytest.raises(SystemExit) as exit_:                             # other bytes: refused
+    with pytest.raises(msc.Exit) as exit_:                               # other bytes: refused
         msc.restore_tasks({"task_defs": {"my_shoot": dict(elsewhere, cfg_sha256="0" * 64)}})
     msc.TASKS.pop("my_shoot", None)
-    assert exit_.value.code == 2 and "changed since the run defined task 'my_shoot'" in capsys.readouterr().err
+    assert exit_.value.status == 2 and "changed since the run defined task 'my_shoot'" in exit_.value.message
 
 
 def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bullets():
@@ -2136,8 +2128,7 @@ def test_tensorboard_curves_are_the_episodes_and_status_lines_and_a_resume_goes_
 
 def test_tensorboard_without_the_package_is_one_line_before_any_game(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)        # as if it were not installed
-    with pytest.raises(SystemExit) as exit_:
-        msc.main(["--target", "s", "--subtasks", "none", "--tensorboard", "--run-dir", str(tmp_path / "r")])
+    code = msc.main(["--target", "s", "--subtasks", "none", "--tensorboard", "--run-dir", str(tmp_path / "r")])
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and err == "msc_a3c.py: error: --tensorboard needs tensorboard: pip install tensorboard"
+    assert code == 2 and err == "msc_a3c.py: error: --tensorboard needs tensorboard: pip install tensorboard"
     assert not (tmp_path / "r").exists()
