@@ -360,12 +360,8 @@ ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorExc
 
 
 class Exit(Exception):
-    """How a command ends other than with status 0, caught once, in main: its one line (None: none) and its exit
-    status: 2 bad input, 3 a run folder being trained, 1 a run or evaluation that failed, 128 + n signal n."""
-
-    def __init__(self, message, status):
-        super().__init__(message)
-        self.message, self.status = message, status
+    """Exit(message, status): how a command ends but with 0, caught once, in main: its one line (None: none) and
+    exit status: 2 bad input, 3 a run folder being trained, 1 a run or evaluation that failed, 128 + n signal n."""
 
 
 def fail(message, status=2):
@@ -668,7 +664,7 @@ def engine_cleaner(pipe):
 # ---------------------------------------------------------------------------
 # Signals: one handler for the whole program
 # ---------------------------------------------------------------------------
-# Its state, in one place: the run whose threads a first signal stops (stop_on_signal sets it), the first signal
+# Its state, in one place: the run whose threads a first signal stops (run_workers sets it), the first signal
 # and when it came, and whether a stopped run's last checkpoint is written (then there is nothing left to save).
 SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
 STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping the games; no table "
@@ -690,18 +686,6 @@ def on_signal(signum, _frame):
     SIGNALS.run.stop.set()
     print(f"\n{signal.Signals(signum).name}: {STOPPING[SIGNALS.run.kind]} (again to quit at once)",
           file=sys.stderr, flush=True)
-
-
-@contextlib.contextmanager
-def stop_on_signal(run):
-    """Inside it a first stop signal sets run.stop, which every thread of the run watches, and unwinds nothing."""
-    before, SIGNALS.run = SIGNALS.run, run
-    if before is None:                        # a command's first run: no signal seen yet
-        SIGNALS.first, SIGNALS.written = None, False
-    try:
-        yield
-    finally:
-        SIGNALS.run = before
 
 
 # ---------------------------------------------------------------------------
@@ -838,46 +822,40 @@ def limit_malloc_arenas(n=MALLOC_ARENAS):
 
 
 class Run:
-    """What the threads of a command share, made in one place, each field with who reads it: training's (a config:
-    Algorithm 1's globals), evaluation's (the agent and its episodes) and the benchmark's (a config, a loop of its
-    own) are one kind of object, so that one runner (run_workers) starts, watches and restarts all their threads."""
+    """What a command's threads share, made in one place, each field with who reads it: training's, evaluation's
+    and the benchmark's, so that one runner (run_workers) starts, watches and restarts all their threads."""
 
     def __init__(self, kind, threads, body, make_env, seed, config=None, resume_state=None, net=None, episodes=0,
                  record=None):
         resume, tasks = resume_state or {}, config["tasks"] if config else []
-        # The runner's (run_workers, worker, start_game, replace, watch_engines): "run", "evaluation" or
-        # "benchmark"; each thread's task, the loop it runs, body(run, thread_id, task, game, generator), its games'
-        # maker and the seed its own are drawn from; what the threads hold, and the faults met.
+        # run_workers, worker and watch_engines: "run", "evaluation" or "benchmark"; each thread's task and loop,
+        # body(run, thread_id, task, game, generator); its games' maker, seeds and RNG states; what threads hold.
         self.kind, self.threads, self.body, self.make_env, self.seed = kind, threads, body, make_env, seed
-        self.rng_states = resume.get("rng_states", {})     # --resume: each thread's action sampling goes on
-        self.lock, self.stop, self.errors = threading.Lock(), threading.Event(), []
-        self.games, self.generators, self.ready = {}, {}, 0   # by thread; ready: games started (the benchmark)
+        self.rng_states, self.games, self.generators = resume.get("rng_states", {}), {}, {}
+        self.lock, self.stop, self.errors, self.ready = threading.Lock(), threading.Event(), [], 0
         self.restarts, self.replace = collections.Counter(), collections.deque()   # by task; threads to start
-        # Algorithm 1's globals (actor_learner's contract), from a config: theta^p and each theta_i^d as flat
-        # vectors, their RMSProp, T and each T_i, Threshold_i and the rates' schedules; a copy theta' per slot.
+        # Algorithm 1's globals (actor_learner's contract), from a config and a checkpoint's state.
         self.config, self.tasks, self.dir = config, tasks, config and config["run_dir"]
         if config:
             torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
         self.shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})) if config else {}
         self.optimizers = {name: SharedRMSProp(flat) for name, flat in self.shared.items()}
-        self.counters = {"T": 0, **{t: 0 for t in tasks}}
         for name, flat in self.shared.items() if resume else ():
             flat.copy_(resume["params"][name])
             self.optimizers[name].g.copy_(resume["rmsprop_g"][name])
-        self.counters.update(resume.get("counters", {}))
+        self.counters = {"T": 0, **{t: 0 for t in tasks}, **resume.get("counters", {})}
         self.thresholds = config["thresholds"] if config else {}
-        self.total_steps = sum(self.thresholds.values())      # status_line
         self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
         n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads)) if config else 0
         self.slots, self.local = RolloutSlots(n_slots), [local_network(tasks) for _ in range(n_slots)]
-        # The machinery around them: finite_gradient's counts, log_episode's files (train opens them: episodes.csv,
-        # its writer, the TensorBoard writers) and the status line's recent rewards; the wall time across resumes;
-        # the signal that stopped the run before its thresholds (main's exit status).
-        self.bad_updates, self.bad_in_a_row = collections.Counter(), collections.Counter()
-        self.log, self.recent = None, {t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks}
+        # status_line, finite_gradient, log_episode (train opens its files: episodes.csv, its writer, TensorBoard's),
+        # the wall time across resumes, and the signal that stopped the run before its thresholds (main's status).
+        self.total_steps, self.recent = sum(self.thresholds.values()), {t: collections.deque(maxlen=REWARD_WINDOW)
+                                                                        for t in tasks}
+        self.bad_updates, self.bad_in_a_row, self.log = collections.Counter(), collections.Counter(), None
         self.started, self.stopped = time.time() - resume.get("elapsed", 0.0), None
-        # Evaluation's (play_episodes): the agent's network, the episodes not yet played and those being played
-        # (thread -> episode), each one's outcome, and the screens seen (--record) or None.
+        # play_episodes: the agent, the episodes to play and being played (thread -> episode), their outcomes and
+        # the screens seen (--record) or None.
         self.net, self.queue, self.claims = net, collections.deque(range(episodes)), {}
         self.results, self.record = [None] * episodes, record
 
@@ -997,10 +975,10 @@ def watch_engines(run, workers, seen):
         game.kill()
 
 
-def run_workers(run, on_tick=None):
+def run_workers(run, on_tick=None, on_end=None):
     """Start a worker per thread, and until all have stopped: watch their engines, start a worker in place of each
-    one replaced, and call on_tick every TICK_SECONDS (a thread left behind by watch_engines is not waited for).
-    Then the run's ending, raised here once: a worker's error, or (but for training, which saves) a signal."""
+    one replaced, call on_tick every TICK_SECONDS, then on_end (a thread left behind by watch_engines is not waited
+    for). A stop signal meanwhile sets run.stop; the ending is raised here once: a worker's error, or a signal."""
     def start_worker(thread_id, replaced=False):
         thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
                                   name=f"worker-{thread_id}-{run.threads[thread_id]}")
@@ -1008,22 +986,27 @@ def run_workers(run, on_tick=None):
         return thread
 
     limit_malloc_arenas()
-    with stop_on_signal(run):
-        workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
+    SIGNALS.run, SIGNALS.first, SIGNALS.written = run, None, False
+    workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
+    try:
+        while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement first
+            while run.replace:
+                thread_id = run.replace.popleft()
+                workers[thread_id] = start_worker(thread_id, replaced=True)
+            time.sleep(TICK_SECONDS)
+            watch_engines(run, workers, seen)
+            if on_tick:
+                on_tick()
+    finally:
+        run.stop.set()
+        while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
+            time.sleep(TICK_SECONDS)
+            watch_engines(run, workers, seen)
         try:
-            while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement
-                while run.replace:
-                    thread_id = run.replace.popleft()
-                    workers[thread_id] = start_worker(thread_id, replaced=True)
-                time.sleep(TICK_SECONDS)
-                watch_engines(run, workers, seen)
-                if on_tick:
-                    on_tick()
+            if on_end:                                # training's last checkpoint: a signal then changes nothing
+                on_end()
         finally:
-            run.stop.set()
-            while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
-                time.sleep(TICK_SECONDS)
-                watch_engines(run, workers, seen)
+            SIGNALS.run = None
     if run.errors:
         raise Exit(f"error: the {run.kind} stopped: {'; '.join(run.errors)}", 1)
     if SIGNALS.first and run.kind != "run":
@@ -1094,23 +1077,22 @@ def train(config, make_env=None, resume_state=None):
             try:
                 save_checkpoint(run)
             except Exit as error:                     # the run goes on; the next timer tries again
-                print(f"msc_a3c.py: {error.message}", file=sys.stderr, flush=True)
+                print(f"msc_a3c.py: {error.args[0]}", file=sys.stderr, flush=True)
 
-    with stop_on_signal(run):                         # through the last checkpoint: a signal then changes nothing
-        try:
-            run_workers(run, on_tick)
-        finally:
-            run.stopped = SIGNALS.first               # a signal during the last checkpoint: the run still finished
-            with run.lock:
-                run.log = None
-            csv_file.close()
-            for curves in (board or {}).values():
-                curves.close()
-            path = save_checkpoint(run)
-            SIGNALS.written = True
+    def on_end():
+        run.stopped = SIGNALS.first                   # a signal during the last checkpoint: the run still finished
+        with run.lock:
+            run.log = None
+        csv_file.close()
+        for curves in (board or {}).values():
+            curves.close()
+        save_checkpoint(run)
+        SIGNALS.written = True
+
+    run_workers(run, on_tick, on_end)
     line = status_line(run, started, [(started, start["T"])])[0]
     print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
-    print(f"checkpoint: {path}", flush=True)
+    print(f"checkpoint: {os.path.join(run.dir, 'checkpoint.pt')}", flush=True)
     return dict(run.counters), run
 
 
@@ -1719,17 +1701,6 @@ def resume_config(args):
     return config, state
 
 
-def new_run_folder(run_dir):
-    """A new run's folder, made and locked; one that holds only a lock (a trainer stopped as it made it) is reused."""
-    if os.path.exists(run_dir) and not (os.path.isdir(run_dir) and set(os.listdir(run_dir)) <= {"trainer.lock"}):
-        fail(f"run folder {run_dir} exists; choose another --run-dir, or --resume it")
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-    except OSError as error:
-        fail(f"run folder {run_dir} cannot be made ({error.strerror}); choose another --run-dir")
-    return lock_run_folder(run_dir)
-
-
 def main(argv=None):
     """The command line: every way a command ends is said here once, 0 or an Exit's status with its one line."""
     if argv is None:                          # the command line; a caller's own handlers are left alone
@@ -1738,9 +1709,9 @@ def main(argv=None):
     try:
         return command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
     except Exit as stop:
-        if stop.message:
-            print(f"msc_a3c.py: {stop.message}", file=sys.stderr, flush=True)
-        return stop.status
+        if stop.args[0]:
+            print(f"msc_a3c.py: {stop.args[0]}", file=sys.stderr, flush=True)
+        return stop.args[1]
     except OSError as error:                  # a file that no check foresaw (a folder named config.json): which
         print(f"msc_a3c.py: error: {error}", file=sys.stderr, flush=True)
         return 1
@@ -1762,7 +1733,14 @@ def command(args, command_line):
         config, state = resume_config(args)
     else:
         config, state = make_config(args), None
-        lock = None if args.benchmark else new_run_folder(config["run_dir"])
+        folder = config["run_dir"]                # one holding only a lock (stopped as it was made) is taken over
+        if not args.benchmark and os.path.exists(folder) and set(os.listdir(folder)) - {"trainer.lock"}:
+            fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
+        try:
+            os.makedirs(folder, exist_ok=True) if not args.benchmark else None
+        except OSError as error:
+            fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
+        lock = None if args.benchmark else lock_run_folder(folder)
     try:
         make_engine_folder()
     except OSError as error:

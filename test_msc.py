@@ -24,6 +24,7 @@ import types
 
 import numpy as np
 import pytest
+import pytest_timeout  # noqa: F401 - required: without it the deadline below would silently not hold
 import torch
 import torch.nn.functional as F
 import vizdoom
@@ -93,7 +94,7 @@ def tiny_config(tmp_path, *extra, name="run"):
     return config
 
 
-def cli(*args, timeout=240, cwd=HERE):
+def cli(*args, timeout=120, cwd=HERE):
     return subprocess.run([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], capture_output=True,
                           text=True, timeout=timeout, cwd=cwd)
 
@@ -1493,13 +1494,14 @@ def start_training(run_dir, threads="2", steps="1000000", patch="", tasks=("s", 
 
 
 def lines_until(stream, words, seconds=60):
-    """The lines read from `stream` up to and including the first that holds `words` (a test fails without it)."""
+    """The lines read from `stream` up to and including the first that holds `words`, or any of a tuple of them (a
+    test fails without it)."""
     lines, found = [], threading.Event()
 
     def read():
         for line in stream:
             lines.append(line)
-            if words in line:
+            if any(w in line for w in ((words,) if isinstance(words, str) else words)):
                 found.set()
                 return
 
@@ -1570,7 +1572,8 @@ def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, comma
     else:
         args = ["--benchmark", "60", "--target", "s", "--subtasks", "c", "--threads", "2"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=HERE)
+                            stderr=subprocess.PIPE, text=True, cwd=HERE, start_new_session=True)
+    STARTED.append(proc)
     wait_for(lambda: engine_pids(proc.pid), what="an engine")
     engines = engine_pids(proc.pid)
     proc.send_signal(sig)
@@ -1590,7 +1593,7 @@ def test_an_engine_that_dies_or_stops_answering_is_replaced_and_the_run_goes_on(
         os.kill(victim, signal.SIGKILL if fault == "killed" else signal.SIGSTOP)   # SIGSTOP: its call waits for good
         # ViZDoom raises, or now and then a killed engine's game waits for good too, and the watchdog takes over
         words = "has not answered for 3 s; killing it and starting the thread again"
-        seen = "".join(lines_until(proc.stderr, "restarting it" if fault == "killed" else words, seconds=30))
+        seen = "".join(lines_until(proc.stderr, ("restarting it", words), seconds=30))
         assert ("game failed" in seen and "restarting it" in seen) or words in seen, seen
         thread = re.findall(r"thread (\d+) \(", seen)[-1]            # the one replaced
         wait_for(lambda: len(engine_pids(proc.pid)) == 2, what="the replacement engine")
@@ -1917,7 +1920,7 @@ def test_a_run_made_in_another_clone_finds_its_cfg_in_scenarios_by_its_digest(ca
     with pytest.raises(msc.Exit) as exit_:                               # other bytes: refused
         msc.restore_tasks({"task_defs": {"my_shoot": dict(elsewhere, cfg_sha256="0" * 64)}})
     msc.TASKS.pop("my_shoot", None)
-    assert exit_.value.status == 2 and "changed since the run defined task 'my_shoot'" in exit_.value.message
+    assert exit_.value.args[1] == 2 and "changed since the run defined task 'my_shoot'" in exit_.value.args[0]
 
 
 def test_a_defined_task_with_pickups_counts_and_pays_each_rise_of_health_or_bullets():
@@ -2027,7 +2030,7 @@ def test_report_table1_of_a_target_without_items(tmp_path, capsys):
 # ---------------------------------------------------------------------------
 # experiments.sh: the grid as rows that any runner (SLURM, xargs) can run
 # ---------------------------------------------------------------------------
-def experiments(*args, env=None, timeout=300):
+def experiments(*args, env=None, timeout=140):
     """bash experiments.sh ARGS with this Python first on PATH (the script calls `python`)."""
     env = dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"], **(env or {}))
     return subprocess.run(["bash", os.path.join(HERE, "experiments.sh"), *args], capture_output=True, text=True,
@@ -2059,7 +2062,7 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
     import fcntl
     settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:300:1", "THREADS": "2"}
     command = experiments("--list", env=settings).stdout.splitlines()[0]
-    run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=300,   # noqa: E731
+    run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=140,   # noqa: E731
                                  env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep
                                           + os.environ["PATH"]))
     row = tmp_path / "rows" / "s+none-seed1"
@@ -2083,7 +2086,7 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
                     or os.geteuid() != 0, reason="needs SLURM (slurmctld, slurmd, munge) and root")
 def test_slurm_runs_a_two_row_array_to_finished_rows(tmp_path):
     result = subprocess.run(["bash", os.path.join(HERE, "results", "paper", "slurm_selftest.sh"), str(tmp_path / "slurm")],
-                            capture_output=True, text=True, timeout=600,
+                            capture_output=True, text=True, timeout=140,
                             env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]))
     assert result.returncode == 0 and "finished rows: 2 of 2" in result.stdout, result.stdout + result.stderr
     assert "slurm_selftest.sh: passed" in result.stdout
