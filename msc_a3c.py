@@ -1733,14 +1733,15 @@ def command(args, command_line):
         config, state = resume_config(args)
     else:
         config, state = make_config(args), None
-        folder = config["run_dir"]                # one holding only a lock (stopped as it was made) is taken over
-        if not args.benchmark and os.path.exists(folder) and set(os.listdir(folder)) - {"trainer.lock"}:
-            fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
-        try:
-            os.makedirs(folder, exist_ok=True) if not args.benchmark else None
-        except OSError as error:
-            fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
-        lock = None if args.benchmark else lock_run_folder(folder)
+        folder = config["run_dir"]
+        if not args.benchmark:                    # a folder holding only a lock (stopped as it was made) is taken over
+            if os.path.exists(folder) and not (os.path.isdir(folder) and set(os.listdir(folder)) <= {"trainer.lock"}):
+                fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
+            try:
+                os.makedirs(folder, exist_ok=True)
+            except OSError as error:
+                fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
+            lock = lock_run_folder(folder)
     try:
         make_engine_folder()
     except OSError as error:
