@@ -133,11 +133,8 @@ run_row() {  # $1 target, $2 subtasks, $3 master steps, $4 seed: train (or resum
     echo "   $name is being run by another runner (its lock $OUT/$name.lock is held); not run twice"; return 3
   fi
   if [ ! -f "$dir/row.txt" ]; then
-    if [ -f "$dir/checkpoint.pt" ]; then
-      args=(--resume "$dir" --steps "$steps")
-    elif [ -d "$dir" ]; then
-      echo "$dir has no checkpoint to resume (stopped before its first); move it aside to start the row again"
-      return 1
+    if [ -f "$dir/checkpoint.pt" ] || [ -f "$dir/config.json" ]; then   # stopped before its first checkpoint:
+      args=(--resume "$dir" --steps "$steps")                          # from T = 0 with its config.json
     else
       args=(--target "$target" --subtasks "$subtasks" --steps "$steps" --seed "$seed" --run-dir "$dir")
       if [ -n "$THREADS" ]; then args+=(--threads "$THREADS"); fi

@@ -341,10 +341,10 @@ STOP_STALL_SECONDS = 5         # the same while the run stops, every other threa
 TICK_SECONDS = 0.25            # run_workers' loop: the watchdog, the status line and the checkpoint timer
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
-MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (see limit_malloc_arenas)
+MALLOC_ARENAS = 2              # glibc malloc arenas for all threads (run_workers)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlots and results/throughput.md)
-RECORD_MAX_STEPS = 1000        # --record keeps at most this many agent steps (about 2 minutes, 5 MB)
+RECORD_MAX_STEPS = 600         # --record keeps at most this many agent steps (69 s of play; Battle: 3 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH = 20               # episodes in the plots' moving average
@@ -360,8 +360,7 @@ ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorExc
 
 
 class Exit(Exception):
-    """Exit(message, status): how a command ends but with 0, caught once, in main: its one line (None: none) and
-    exit status: 2 bad input, 3 a run folder being trained, 1 a run or evaluation that failed, 128 + n signal n."""
+    """Exit(message, status), caught once in main: 2 bad input, 3 a busy run folder, 1 a failure, 128 + n signal n."""
 
 
 def fail(message, status=2):
@@ -370,8 +369,7 @@ def fail(message, status=2):
 
 
 def compiled(fn):
-    """fn as TorchScript, whose whole body runs in C++ without holding Python's GIL; fn itself (the same
-    operations, run by Python) where this torch has no TorchScript or cannot compile it (results/throughput.md)."""
+    """fn as TorchScript (run in C++ without Python's GIL), or fn itself where this torch cannot compile it."""
     try:
         with warnings.catch_warnings(action="ignore"):       # TorchScript is deprecated in torch 2.x
             return torch.jit.script(fn)
@@ -379,9 +377,7 @@ def compiled(fn):
         return fn
 
 
-# ---------------------------------------------------------------------------
-# Tasks and games
-# ---------------------------------------------------------------------------
+# --- Tasks and games -------------------------------------------------------
 # A task is a ViZDoom config file: its map (doom_scenario_path), buttons (the head's actions),
 # timeout and rewards. TASKS adds what a cfg cannot say: a title, the maps of random starts, the
 # reward scale, the measures logged and drawn (curve: c and cn by survival, since their reward holds
@@ -401,8 +397,7 @@ PICKUP_VARIABLES = ("HEALTH", "AMMO2")   # --task ...:pickups=R: a medkit raises
 
 
 def read_cfg(path):
-    """What a ViZDoom config says of its task, read without starting a game: its path, map file (or None),
-    map name and button count; a ValueError if ViZDoom cannot read it."""
+    """A ViZDoom config's path, map file (or None), map name and button count, read without a game; else ValueError."""
     game = vizdoom.DoomGame()
     with tempfile.TemporaryFile() as said:      # ViZDoom warns on its own stderr: caught for our one line
         sys.stderr.flush()
@@ -437,8 +432,7 @@ def file_digest(path):
 
 
 def task_from_cfg(spec, path):
-    """A built-in task's full spec: `spec` (what a cfg cannot say) with what its cfg says; a cfg that cannot
-    be read leaves `broken`, which parse_tasks reports."""
+    """A built-in task's spec with what its cfg says; a cfg that cannot be read leaves `broken` (parse_tasks)."""
     try:
         info = read_cfg(path)
     except ValueError as error:
@@ -503,12 +497,6 @@ def preprocess(screen):
     return POOL_SCREEN(torch.from_numpy(screen)).numpy()
 
 
-def make_engine_folder():
-    """Create ./_vizdoom/ before any engine starts: engines started at once race to make it, and a loser
-    crashes the whole process (segfault) instead of raising."""
-    os.makedirs(ENGINE_FOLDER, exist_ok=True)
-
-
 class DoomTask:
     """One ViZDoom game playing one task; an agent step repeats the action for m tics. medkit_bonus: raw reward
     added whenever health rises (a medkit picked); the map's own reward when 0."""
@@ -526,7 +514,7 @@ class DoomTask:
         game.set_window_visible(False)
         game.set_sound_enabled(False)
         game.set_seed(int(seed) % (2 ** 31))
-        make_engine_folder()
+        os.makedirs(ENGINE_FOLDER, exist_ok=True)   # engines started at once race to make it, and a loser segfaults
         game.init()
         self.game = game
         # Its engine process, by pid and start time, told to the engine cleaner if main started one (one write
@@ -597,12 +585,9 @@ def training_games(config):
     return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
 
 
-# ---------------------------------------------------------------------------
-# Engine processes: found, watched and never left behind
-# ---------------------------------------------------------------------------
+# --- Engine processes: found, watched and never left behind ----------------
 def engine_pid(instance_id):
-    """The pid of this process's engine started with +viz_instance_id `instance_id` (an engine's parent is a
-    helper thread of ViZDoom's, so every thread's children are searched), or None."""
+    """The pid of this process's engine with +viz_instance_id `instance_id` (among every thread's children), or None."""
     for thread in os.listdir(f"/proc/{os.getpid()}/task") if os.path.isdir("/proc") else ():   # Linux only
         pids = []
         with contextlib.suppress(OSError), open(f"/proc/{os.getpid()}/task/{thread}/children") as f:
@@ -615,8 +600,7 @@ def engine_pid(instance_id):
 
 
 def start_time(pid):
-    """A process's start time (clock ticks since boot), which tells it apart from a later one with its pid; 0 if
-    it is gone."""
+    """A process's start time in clock ticks since boot, telling it from a later one with its pid; 0 if gone."""
     with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as f:
         return f.read().rpartition(")")[2].split()[19]
     return 0
@@ -644,10 +628,8 @@ def start_engine_cleaner():
 
 
 def engine_cleaner(pipe):
-    """Wait until the pipe from the trainer closes, however it died, then SIGKILL the engines it registered that
-    still run (the same pid, start time and name) and remove their shared-memory files."""
+    """When the trainer's pipe closes (however it died), SIGKILL its live engines (same pid, start time, name)."""
     # A session of its own, deaf to Ctrl-C and SIGTERM: what stops the trainer's group leaves it to clean up.
-    # On an ordinary exit the engines are closed already and there is nothing to do.
     os.setsid()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
@@ -661,20 +643,16 @@ def engine_cleaner(pipe):
                 os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
 
 
-# ---------------------------------------------------------------------------
-# Signals: one handler for the whole program
-# ---------------------------------------------------------------------------
+# --- Signals: one handler for the whole program ----------------------------
 # Its state, in one place: the run whose threads a first signal stops (run_workers sets it), the first signal
 # and when it came, and whether a stopped run's last checkpoint is written (then there is nothing left to save).
 SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
-STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping the games; no table "
-            "is written", "benchmark": "stopping the benchmark"}
+STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping; no table is written"}
 
 
 def on_signal(signum, _frame):
-    """Ctrl-C, SIGTERM, in every command: the first stops the run's threads (training then writes its checkpoint),
-    or where no threads run unwinds the main thread (Exit); a repeat, or one once the checkpoint is written, exits
-    at once (the engine cleaner kills the engines)."""
+    """Ctrl-C, SIGTERM, any command: the first stops the run's threads, or unwinds the main thread (Exit) where none
+    run; a repeat, or one once the last checkpoint is written, exits at once (the engine cleaner kills the engines)."""
     now = time.time()
     if SIGNALS.written or SIGNALS.first is not None and now - SIGNALS.at >= SAME_SIGNAL_SECONDS:
         os._exit(128 + signum)
@@ -684,16 +662,13 @@ def on_signal(signum, _frame):
     if SIGNALS.run is None:
         raise Exit(None, 128 + signum)
     SIGNALS.run.stop.set()
-    print(f"\n{signal.Signals(signum).name}: {STOPPING[SIGNALS.run.kind]} (again to quit at once)",
+    print(f"\n{signal.Signals(signum).name}: {STOPPING.get(SIGNALS.run.kind, 'stopping')} (again to quit at once)",
           file=sys.stderr, flush=True)
 
 
-# ---------------------------------------------------------------------------
-# The run: the network compiled, shared weights, rollout slots, worker threads
-# ---------------------------------------------------------------------------
+# --- The run: the network compiled, shared weights, rollout slots, worker threads ---
 class OneTask(nn.Module):
-    """MasterSlaveNet's forward and act for one task, the same lines typed for TorchScript (which cannot pick a
-    head by a name known only at run time) over the same layers; tests check them against the plain module."""
+    """MasterSlaveNet's forward and act for one task, typed for TorchScript over the same layers (tests: equal)."""
 
     def __init__(self, net, task):
         super().__init__()
@@ -715,8 +690,7 @@ class OneTask(nn.Module):
 
 
 class CompiledNet(MasterSlaveNet):
-    """MasterSlaveNet whose forward and act are one TorchScript call each, run in C++ without Python's GIL: with
-    16 threads on 2 cores, 1.2 times the plain module's speed (results/throughput.md); local_network compiles it."""
+    """MasterSlaveNet with forward and act one TorchScript call each, without the GIL (1.2x, results/throughput.md)."""
 
     def forward(self, frames, state, task):
         return self.compiled[task](frames, state)
@@ -751,8 +725,7 @@ def parameter_groups(net):
 
 
 def local_network(tasks):
-    """A copy theta^p', theta_i^d' for one rollout slot: a rollout syncs it at its start and uses it only until
-    its update, so a copy per slot (cores + 2) serves as one per thread (16) and stays in the caches."""
+    """A rollout slot's copy theta^p', theta_i^d', synced at each rollout's start: cores + 2 serve 16 threads."""
     sizes = {t: TASKS[t]["n_actions"] for t in tasks}
     net = CompiledNet(sizes) if torchscript_compiles() else MasterSlaveNet(sizes)
     flat = parameter_groups(net)
@@ -767,7 +740,7 @@ class RolloutSlots:
     `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'."""
 
     def __init__(self, n):
-        self.free, self.mutex, self.waiting = list(range(n)), threading.Lock(), collections.deque()
+        self.free, self.mutex, self.waiting = list(range(n)), threading.RLock(), collections.deque()
         self.held = {}                   # thread -> its slot
 
     def __enter__(self):
@@ -786,27 +759,22 @@ class RolloutSlots:
         with self.mutex:
             slot = self.held.pop(threading.get_ident(), None)
             if slot is not None:         # None: the slot was forfeited while its thread stalled (forfeit)
-                self.hand_over(slot)
-
-    def hand_over(self, slot):
-        """Give `slot` to the first thread waiting, or free it (with the mutex held)."""
-        if self.waiting:
-            turn = self.waiting.popleft()
-            turn[1] = slot
-            turn[0].release()
-        else:
-            self.free.append(slot)
+                self.add(slot)
 
     def forfeit(self, thread):
-        """Take back the slot `thread` holds (a thread left behind by watch_engines), never to be handed over by it
-        if it wakes; whether it held one."""
+        """Take back the slot of `thread`, left behind by watch_engines, never to be handed over by it; whether held."""
         with self.mutex:
             return self.held.pop(thread, None) is not None
 
     def add(self, slot):
-        """One more slot, numbered `slot`: in place of a forfeited one."""
+        """Give `slot` to the first thread waiting, or free it: a rollout's, or a new one in place of a forfeited."""
         with self.mutex:
-            self.hand_over(slot)
+            if self.waiting:
+                turn = self.waiting.popleft()
+                turn[1] = slot
+                turn[0].release()
+            else:
+                self.free.append(slot)
 
 
 def batch_scheduling():
@@ -815,22 +783,17 @@ def batch_scheduling():
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
-def limit_malloc_arenas(n=MALLOC_ARENAS):
-    """Cap glibc's per-thread malloc arenas: with 16 threads they fragment and resident memory creeps up."""
-    with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
-        ctypes.CDLL(None).mallopt(-8, n)                 # -8 is M_ARENA_MAX
-
-
 class Run:
-    """What a command's threads share, made in one place, each field with who reads it: training's, evaluation's
-    and the benchmark's, so that one runner (run_workers) starts, watches and restarts all their threads."""
+    """What a command's threads share, each field said once with its readers; run_workers runs every command's."""
 
-    def __init__(self, kind, threads, body, make_env, seed, config=None, resume_state=None, net=None, episodes=0,
-                 record=None):
+    def __init__(self, kind, make_env, config=None, resume_state=None, threads=None, body=actor_learner, seed=None,
+                 net=None, episodes=0, record=None):
         resume, tasks = resume_state or {}, config["tasks"] if config else []
         # run_workers, worker and watch_engines: "run", "evaluation" or "benchmark"; each thread's task and loop,
         # body(run, thread_id, task, game, generator); its games' maker, seeds and RNG states; what threads hold.
-        self.kind, self.threads, self.body, self.make_env, self.seed = kind, threads, body, make_env, seed
+        # A run's seed is new at each resume (from its checkpoint); a worker adds its thread's number.
+        self.kind, self.threads, self.body, self.make_env = kind, threads or config["thread_tasks"], body, make_env
+        self.seed = config["seed"] * 1000 + 1000003 * config["resumes"] if seed is None else seed
         self.rng_states, self.games, self.generators = resume.get("rng_states", {}), {}, {}
         self.lock, self.stop, self.errors, self.ready = threading.Lock(), threading.Event(), [], 0
         self.restarts, self.replace = collections.Counter(), collections.deque()   # by task; threads to start
@@ -846,7 +809,7 @@ class Run:
         self.counters = {"T": 0, **{t: 0 for t in tasks}, **resume.get("counters", {})}
         self.thresholds = config["thresholds"] if config else {}
         self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
-        n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads)) if config else 0
+        n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(self.threads)) if config else 0
         self.slots, self.local = RolloutSlots(n_slots), [local_network(tasks) for _ in range(n_slots)]
         # status_line, finite_gradient, log_episode (train opens its files: episodes.csv, its writer, TensorBoard's),
         # the wall time across resumes, and the signal that stopped the run before its thresholds (main's status).
@@ -854,14 +817,12 @@ class Run:
                                                                         for t in tasks}
         self.bad_updates, self.bad_in_a_row, self.log = collections.Counter(), collections.Counter(), None
         self.started, self.stopped = time.time() - resume.get("elapsed", 0.0), None
-        # play_episodes: the agent, the episodes to play and being played (thread -> episode), their outcomes and
-        # the screens seen (--record) or None.
+        # play_episodes: the agent, the episodes to play and in play (thread -> episode), outcomes, --record's screens.
         self.net, self.queue, self.claims = net, collections.deque(range(episodes)), {}
         self.results, self.record = [None] * episodes, record
 
     def finite_gradient(self, thread_id, task, norm):
-        """Whether a rollout's gradient, of this norm, may be applied: a non-finite one never is, and is counted;
-        MAX_BAD_UPDATES in a row in a thread stop the run (a network that has diverged)."""
+        """Whether a gradient may be applied: non-finite ones are counted, and MAX_BAD_UPDATES in a row stop the run."""
         if math.isfinite(norm):
             self.bad_in_a_row[thread_id] = 0
             return True
@@ -873,8 +834,7 @@ class Run:
         return False
 
     def log_episode(self, task, thread_id, reward, length, measures):
-        """An episode's row in episodes.csv and its TensorBoard curves while train holds them open (a thread that
-        watch_engines left behind and that wakes later writes nothing), and its reward in the status line's mean."""
+        """An episode's row and curves while train holds the log open (never after), its reward in the status line."""
         with self.lock:
             self.recent[task].append(reward)
             if self.log is not None:
@@ -886,15 +846,7 @@ class Run:
                 board_episode(board, task, self.counters[task], dict(reward=reward, length=length, **measures))
 
 
-def new_run(config, make_env, resume_state=None, threads=None, body=actor_learner, kind="run"):
-    """A training run (or the benchmark's) from its config, and from a checkpoint's state on --resume."""
-    seed = config["seed"] * 1000 + 1000003 * config["resumes"]        # a worker adds its thread's number
-    return Run(kind, threads or config["thread_tasks"], body, make_env, seed, config, resume_state)
-
-
-# ---------------------------------------------------------------------------
-# Threads: one runner for training, evaluation and the benchmark, which watches and restarts them
-# ---------------------------------------------------------------------------
+# --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
 def start_game(run, task, seed):
     """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
     for attempt in range(1, MAX_GAME_STARTS + 1):
@@ -950,8 +902,7 @@ def replace(run, thread_id, game):
 
 
 def watch_engines(run, workers, seen):
-    """Replace the worker of any game whose step or reset has waited STALL_SECONDS for its engine; seen:
-    thread -> (call, ticks in it)."""
+    """Replace the worker of any game whose engine has not answered for STALL_SECONDS; seen: thread -> (call, ticks)."""
     # A game whose engine was killed holding its message queue's lock waits for good (ViZDoom 1.3.2 raises nothing;
     # results/robustness.md): its engine is killed and its thread left, a new rollout slot in place of any it holds.
     stopping = run.stop.is_set()
@@ -976,16 +927,16 @@ def watch_engines(run, workers, seen):
 
 
 def run_workers(run, on_tick=None, on_end=None):
-    """Start a worker per thread, and until all have stopped: watch their engines, start a worker in place of each
-    one replaced, call on_tick every TICK_SECONDS, then on_end (a thread left behind by watch_engines is not waited
-    for). A stop signal meanwhile sets run.stop; the ending is raised here once: a worker's error, or a signal."""
+    """A worker per thread; until all stop: watch engines, start replacements, on_tick every TICK_SECONDS; then
+    on_end. A signal sets run.stop; the ending is raised here once (a worker's error, or a signal)."""
     def start_worker(thread_id, replaced=False):
         thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
                                   name=f"worker-{thread_id}-{run.threads[thread_id]}")
         thread.start()
         return thread
 
-    limit_malloc_arenas()
+    with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
+        ctypes.CDLL(None).mallopt(-8, MALLOC_ARENAS)     # M_ARENA_MAX: 16 threads' arenas fragment, memory creeps
     SIGNALS.run, SIGNALS.first, SIGNALS.written = run, None, False
     workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
     try:
@@ -1015,10 +966,8 @@ def run_workers(run, on_tick=None, on_end=None):
 
 def duration(seconds):
     """Seconds as 1h02m, 3m05s or 42s."""
-    seconds = int(round(seconds))
-    if seconds >= 3600:
-        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
-    return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
+    s = int(round(seconds))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
 
 
 def status_line(run, started, history):
@@ -1030,8 +979,7 @@ def status_line(run, started, history):
     T = counters["T"]
     rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
     window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
-    left = max(run.total_steps - T, 0)
-    eta = duration(left / window_rate) if window_rate > 0 else "?"
+    eta = duration(max(run.total_steps - T, 0) / window_rate) if window_rate > 0 else "?"
     rss = "?"
     with contextlib.suppress(OSError), open("/proc/self/statm") as f:    # resident memory now (Linux only)
         rss = f"{int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20:.0f}"
@@ -1051,7 +999,7 @@ def status_line(run, started, history):
 
 def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
-    run = new_run(config, make_env or training_games(config), resume_state)
+    run = Run("run", make_env or training_games(config), config, resume_state)
     start = dict(run.counters)                        # the checkpoint's, or zero
     kept = cut_episodes(run.dir, start)
     csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
@@ -1097,9 +1045,8 @@ def train(config, make_env=None, resume_state=None):
 
 
 def live_curves(run, start, kept):
-    """--tensorboard: the run's curves in RUN/tensorboard/, a writer a task (by T_i) and one for the run (by T); from
-    the checkpoint's counters on, what an earlier trainer wrote is hidden (purge_step) and the kept episodes at those
-    counters written again, so that the curves show episodes.csv's episodes, once each."""
+    """--tensorboard: a writer per task (by T_i), one for the run (by T); from the checkpoint's counters on, what an
+    earlier trainer wrote is purged and the kept episodes at those counters written again, as in episodes.csv."""
     from torch.utils.tensorboard import SummaryWriter     # optional: only --tensorboard needs it
     board = {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
                                  purge_step=start[counter])
@@ -1117,12 +1064,9 @@ def board_episode(board, task, T_i, values):
         board[f"task-{task}"].add_scalar(name, value, T_i)
 
 
-# ---------------------------------------------------------------------------
-# Checkpoints and the run folder
-# ---------------------------------------------------------------------------
+# --- Checkpoints and the run folder ----------------------------------------
 def save_checkpoint(run):
-    """Model, RMSProp statistics, counters and RNG states, written whole (write_whole), with the TensorBoard curves up
-    to its counters flushed; an Exit of one line if it cannot be written (the last good checkpoint is kept)."""
+    """Model, RMSProp g, counters, RNG states written whole, TensorBoard flushed; else an Exit (the last one kept)."""
     with run.lock:
         counters = dict(run.counters)
     state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
@@ -1143,8 +1087,7 @@ def save_checkpoint(run):
 
 
 def write_whole(path, data):
-    """data written to path.tmp, then renamed to path: no reader ever sees half a file, and whatever stops the
-    write (a full disk, a signal) leaves no .tmp behind."""
+    """data to path.tmp, renamed to path: no reader sees half a file, and a failed write leaves no .tmp behind."""
     try:
         with open(path + ".tmp", "wb") as f:
             f.write(data)
@@ -1158,9 +1101,8 @@ def write_whole(path, data):
 
 
 def cut_episodes(run_dir, counters):
-    """episodes.csv cut back to the rows of the checkpoint's past (T at most its T), written whole, before a run
-    trains on: a trainer killed after its checkpoint logged episodes of weights that no checkpoint holds, and the
-    resumed run plays that stretch again -> the rows kept."""
+    """episodes.csv cut back to the rows with T at most the checkpoint's, written whole -> the rows kept: a trainer
+    killed after its checkpoint logged episodes of weights no checkpoint holds, which the resume plays again."""
     path, at_T = os.path.join(run_dir, "episodes.csv"), CSV_FIELDS.index("T")
     if not os.path.isfile(path):
         return []
@@ -1175,8 +1117,7 @@ def cut_episodes(run_dir, counters):
 
 
 def lock_run_folder(run_dir):
-    """An exclusive lock on the run folder while this process trains it (it dies with the process, however that
-    ends): a second trainer of the folder is refused with one line and exit status 3, before any game starts."""
+    """An exclusive lock on the run folder while its handle is open; a second trainer exits 3, before any game."""
     handle = open(os.path.join(run_dir, "trainer.lock"), "a+")
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1196,8 +1137,7 @@ def load_checkpoint(path):
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
-        # Refused by weights_only, torch's message runs to several lines and advises weights_only=False,
-        # unsafe for a file of unknown origin: one line instead.
+        # weights_only's refusal runs to lines urging weights_only=False, unsafe for a file of unknown origin
         detail = ("torch cannot read it as tensors and plain data" if "Weights only load" in str(error)
                   else "torch cannot read it: " + (str(error).strip().splitlines() or [""])[0][:160])
         fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
@@ -1215,26 +1155,22 @@ def load_checkpoint(path):
     return state
 
 
-# ---------------------------------------------------------------------------
-# 4.5 Evaluation: play a trained agent on its target task
-# ---------------------------------------------------------------------------
+# --- 4.5 Evaluation: play a trained agent on its target task ---------------
 def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
-    """The checkpoint's target task played for `episodes` episodes on `threads` games at once, each episode with
-    its own seed (any number of threads plays the same ones) -> number, seed, reward, length and measures of each."""
+    """The checkpoint's target played `episodes` times, each from its own seed, on `threads` games -> the outcomes."""
     # record: a list receiving (screen, episode, step, reward so far, measures) of every screen seen (one game).
     task = state["config"]["target"]
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
         flat.copy_(state["params"][name])
-    run = Run("evaluation", [task] * threads, play_episodes, make_env or DoomTask, seed, net=local.net,
-              episodes=episodes, record=record)
+    run = Run("evaluation", make_env or DoomTask, threads=[task] * threads, body=play_episodes, seed=seed,
+              net=local.net, episodes=episodes, record=record)
     run_workers(run)
     return run.results
 
 
 def play_episodes(run, thread_id, task, game, generator):
-    """--eval's loop: the next episode (or again the one a replaced thread left unfinished), played from its own
-    seed, its outcome in run.results."""
+    """--eval's loop: the next episode (or one a replaced thread left unfinished) from its own seed, to run.results."""
     torch.set_grad_enabled(False)                     # in this thread only: acting needs no gradients
     frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     while not run.stop.is_set():
@@ -1283,12 +1219,9 @@ def evaluation_checkpoints(paths, out):
 
 
 def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1):
-    """Table 1: one row per checkpoint with mean and standard deviation of reward, length, Frag and Items (in
-    `out`), one row per episode played (in episodes_path(out)); record: a WebP file of the episodes played."""
+    """Table 1: a row per checkpoint (mean, std of reward, length, Frag, Items) in `out`, a row per episode beside."""
     task = states[0]["config"]["target"]
-    measures = ["reward", "length"] + [m for m in ("kills", "items", "medkits", "health")
-                                       if m in TASKS[task]["measures"]]
-    label = {m: "Frag" if m == "kills" else m.title() for m in measures}
+    measures = ["reward", "length", *sorted(TASKS[task]["measures"], key=("kills", "items", "medkits", "health").index)]
     rows, played, screens = [], [], None if record is None else []
     games = 1 if record is not None else min(threads, episodes)   # --record: one game, its episodes in order
     for path, state in zip(paths, states):
@@ -1301,9 +1234,8 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
             values = np.array([r[m] for r in results], dtype=float)
             row[f"{m}_mean"], row[f"{m}_std"] = round(values.mean(), 3), round(values.std(), 3)
         rows.append(row)
-    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, "
-          f"{games} games at once")
-    print(f"{'agent, run folder, T':60s} " + " ".join(f"{label[m]:>17s}" for m in measures))
+    print(f"{TASKS[task]['title']}: {episodes} episodes per agent, seed {seed}, {games} games at once")
+    print(f"{'agent, run folder, T':60s} " + " ".join(f"{m.title().replace('Kills', 'Frag'):>17s}" for m in measures))
     for row in rows:
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
         name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
@@ -1333,17 +1265,14 @@ def write_recording(screens, path, task):
     step_ms = round(FRAME_SKIP * 1000 / 35)             # Doom runs 35 tics a second: real-time playback
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=step_ms, loop=0, quality=RECORD_QUALITY)
     episodes = len({s[1] for s in screens})
-    kept = f"the first {RECORD_MAX_STEPS} agent steps" if len(frames) == RECORD_MAX_STEPS else f"{len(frames)} agent steps"
+    kept = ("the first " if len(frames) == RECORD_MAX_STEPS else "") + f"{len(frames)} agent steps"
     print(f"recording: {path} ({kept} of {episodes} episode{'s' * (episodes > 1)}, "
           f"{os.path.getsize(path) / 2 ** 20:.1f} MB)")
 
 
-# ---------------------------------------------------------------------------
-# Figures 4-6: learning curves from episodes.csv
-# ---------------------------------------------------------------------------
+# --- Figures 4-6: learning curves from episodes.csv ------------------------
 def seed_band(curves, smooth, points):
-    """Moving averages of `smooth` episodes of each (T_i, value) curve, read at `points` T_i where all have
-    data: the grid, and the mean, lowest and highest over the curves."""
+    """Each (T_i, value) curve's moving average of `smooth`, at `points` common T_i -> grid, mean, lowest, highest."""
     averaged = []
     for episodes in curves:
         k = max(1, min(smooth, len(episodes)))
@@ -1369,14 +1298,8 @@ def run_config(run_dir):
     return config
 
 
-def plotted(task):
-    """A task's title and curve for --plot; a run's --task, which --plot does not define again, by reward."""
-    return TASKS.get(task, dict(title=task, curve="reward"))
-
-
 def episode_rows(run_dir):
-    """A run folder's episodes as rows: its episodes.csv.gz (a finished run kept small), then its episodes.csv
-    (what a run resumed after compression went on to write)."""
+    """A run folder's episodes: episodes.csv.gz (a finished run), then episodes.csv (what a later resume wrote)."""
     path, rows = os.path.join(run_dir, "episodes.csv"), []
     if not os.path.isfile(path) and not os.path.isfile(path + ".gz"):
         fail(f"{path} not found (nor {path}.gz); give run folders")
@@ -1400,7 +1323,7 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
         if config.get("medkit_bonus") == {t: 0 for t in config["tasks"]} and {"c", "cn"} & set(config["tasks"]):
             name += ", map rewards"
         for task in [t for t in config["tasks"] if tasks is None or t in tasks]:
-            curve = plotted(task)["curve"]
+            curve = TASKS.get(task, {}).get("curve", "reward")      # a run's --task (not defined here): reward
             episodes = sorted((int(r["T_i"]), float(r[curve])) for r in rows if r["task"] == task)
             if len(episodes) >= 2:
                 groups.setdefault(task, {}).setdefault(name, []).append((config["seed"], np.array(episodes)))
@@ -1426,10 +1349,10 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
             line, = ax.plot(grid, mean, label=f"{name}, seed{'s' * (len(runs) > 1)} {seeds}{band}")
             if len(runs) > 1:
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
-        ax.set_title(f"{plotted(task)['title']} ({task})")
+        ax.set_title(f"{TASKS.get(task, {}).get('title', task)} ({task})")
         ax.set_xlabel("agent steps of the task (T_i)")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-        what = "episode length (agent steps)" if plotted(task)["curve"] == "length" else "episode reward"
+        what = "episode length (agent steps)" if TASKS.get(task, {}).get("curve") == "length" else "episode reward"
         ax.set_ylabel(f"{what}, mean of {smooth}")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -1439,12 +1362,9 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
     print(f"plot: {out}")
 
 
-# ---------------------------------------------------------------------------
-# Throughput: --benchmark
-# ---------------------------------------------------------------------------
+# --- Throughput: --benchmark -----------------------------------------------
 def play(run, thread_id, task, game, generator, policy):
-    """--benchmark's loop without learning: rollouts of random actions, or of the policy's (policy=True), played by
-    the rollout slot's copy theta' (compiled before the measurement starts)."""
+    """--benchmark's loop without learning: rollouts of random actions, or (policy=True) of the slot's theta'."""
     torch.set_grad_enabled(False)                     # in this thread only
     frames = np.zeros((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
     frames[0], state = game.reset(), zero_state()
@@ -1467,16 +1387,15 @@ def play(run, thread_id, task, game, generator, policy):
 
 
 def benchmark(config, seconds, make_env=None):
-    """Agent steps/s of the games alone (random actions), of the games with the policy acting, of training with one
-    thread and with all; and the scaling of training from one thread to all."""
+    """Agent steps/s of the games alone, with the policy acting, training on one thread and on all; the scaling."""
     results = {}
     print(compiled_path(), flush=True)
     phases = [("env", functools.partial(play, policy=False), config["thread_tasks"]),
               ("act", functools.partial(play, policy=True), config["thread_tasks"]),
               ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
     for name, loop, threads in phases:
-        run = new_run(dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]}),
-                      make_env or training_games(config), threads=threads, body=loop, kind="benchmark")
+        endless = dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]})
+        run = Run("benchmark", make_env or training_games(config), endless, threads=threads, body=loop)
         window = {}
 
         def on_tick():
@@ -1499,9 +1418,7 @@ def benchmark(config, seconds, make_env=None):
     return results, scaling
 
 
-# ---------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------
+# --- Command line ----------------------------------------------------------
 def number(kind, valid, words):
     """An argparse type: text read by `kind` and accepted by `valid`, or the error 'expected WORDS, got TEXT'."""
     def read(text):
@@ -1600,8 +1517,7 @@ def parse_tasks(target, subtasks_text, n_threads):
 
 
 def parse_task_options(texts):
-    """The --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] options: each defined in TASKS (exit 2 on a bad one)
-    -> definitions."""
+    """Each --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] defined in TASKS (exit 2 on a bad one) -> definitions."""
     definitions = {}
     for text in texts:
         name, equals, rest = text.partition("=")
@@ -1662,8 +1578,7 @@ def make_config(args):
 
 
 def continued(reached, counters, ends):
-    """The rate schedules of a run resumed with a new --steps: each rate goes on from the value it has reached,
-    annealed from there to the final rate at its new end (not started again from its initial rate)."""
+    """A resume's new --steps: each rate anneals on from the value it has reached to the final rate at its new end."""
     schedule = {}
     for name, (_, _, end) in ends.items():
         counter = counters["T" if name == "perception" else name]
@@ -1672,8 +1587,7 @@ def continued(reached, counters, ends):
 
 
 def resume_config(args):
-    """The run's config from its checkpoint, or (stopped before its first) from its config.json to start again from
-    T = 0, checked against the options given -> config, checkpoint (None)."""
+    """The run's config from its checkpoint, or from config.json (none yet: from T = 0), checked -> config, state."""
     if args.task:
         fail("--task cannot be given with --resume; the run keeps its own task definitions")
     path = os.path.join(args.resume, "checkpoint.pt")
@@ -1731,6 +1645,9 @@ def command(args, command_line):
         run_files = [os.path.join(args.resume, name) for name in ("checkpoint.pt", "config.json")]
         lock = lock_run_folder(args.resume) if any(map(os.path.isfile, run_files)) else None
         config, state = resume_config(args)
+        if state and all(state["counters"][t] >= n for t, n in config["thresholds"].items()):
+            print(f"{args.resume} has finished at T={state['counters']['T']}; a larger --steps trains it on")
+            return 0
     else:
         config, state = make_config(args), None
         folder = config["run_dir"]
@@ -1743,7 +1660,7 @@ def command(args, command_line):
                 fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
             lock = lock_run_folder(folder)
     try:
-        make_engine_folder()
+        os.makedirs(ENGINE_FOLDER, exist_ok=True)
     except OSError as error:
         if lock is not None and not args.resume:  # made just now, holding only the lock: bad input leaves nothing
             os.remove(lock.name)

@@ -523,7 +523,7 @@ def one_rollout_run(tmp_path):
     run leaves it, not zero; every slot's theta' stale, so that a rollout must synchronise it."""
     config = tiny_config(tmp_path, "--lr-perception", "2e-3", "--lr-heads", "5e-3")
     config["thresholds"] = {"c": 5000, "s": 3000}
-    run = msc.new_run(config, make_env=None)
+    run = msc.Run("run", None, config)
     run.counters.update(T=1500, c=1200, s=300)
     torch.manual_seed(7)
     for opt in run.optimizers.values():
@@ -725,6 +725,13 @@ def copy_of(run_dir, tmp_path, name="copy"):
     return str(shutil.copytree(run_dir, tmp_path / name))
 
 
+def unreadable_config(run_dir):
+    """The run folder with half its config.json, as a disk that filled up might leave it -> the folder."""
+    with open(os.path.join(run_dir, "config.json"), "r+") as f:
+        f.truncate(len(f.read()) // 2)
+    return run_dir
+
+
 def checkpoint_with(small_run, path, config=None, params=None):
     """The small run's checkpoint with its config and params changed (merged), saved at `path` -> path."""
     state = torch.load(os.path.join(small_run, "checkpoint.pt"), weights_only=True)
@@ -813,6 +820,8 @@ BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and 
                                           "--out", "x.png"], "do not overlap; plot those seeds apart"),
     "plot of a corrupt episodes.csv.gz": (lambda d, r, m: ["--plot", corrupt_gzip(copy_of(r, d)), "--out", "x.png"],
                                           "cannot be read (EOFError: Compressed file ended"),
+    "plot of an unreadable config.json": (lambda d, r, m: ["--plot", unreadable_config(copy_of(r, d)), "--out", "x.png"],
+                                          "config.json cannot be read (JSONDecodeError: "),
     "plot of a config without keys": (lambda d, r, m: ["--plot", plot_folder(d / "nokeys", {"seed": 1}, []),
                                                        "--out", "x.png"], "is not a run's config: it lacks subtasks, target, tasks"),
     "built-in task whose cfg is broken": (lambda d, r, m: m.setitem(msc.TASKS, "s", dict(msc.TASKS["s"], broken="no cfg"))
@@ -904,6 +913,9 @@ def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_
     assert msc.main(["--resume", copy_of(small_run, tmp_path), "--steps", "400"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("msc_a3c.py: error: the run stopped: thread ") and err[-1].endswith(": ValueError: a bug in the game")
+    assert msc.main(["--benchmark", "5", "--target", "c", "--subtasks", "s", "--threads", "2"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("msc_a3c.py: error: the benchmark stopped: thread ") and err[-1].endswith(": ValueError: a bug in the game")
     monkeypatch.setattr(msc, "DoomTask", Broken)                 # evaluation's games
     assert msc.main(["--eval", os.path.join(small_run, "checkpoint.pt"), "--threads", "1",
                      "--out", str(tmp_path / "t.csv")]) == 1
@@ -923,7 +935,7 @@ def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_
 # ---------------------------------------------------------------------------
 def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
     config = tiny_config(tmp_path, "--steps", "100000")
-    start = msc.new_run(config, CueEnv).shared                    # the initial weights of the run
+    start = msc.Run("run", CueEnv, config).shared                    # the initial weights of the run
     real_loss = msc.a3c_loss
     monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(msc.Exit, match="non-finite gradients in a row"):
@@ -932,6 +944,19 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
     for name, flat in start.items():                              # nothing was applied
         assert torch.equal(state["params"][name], flat)
     assert state["counters"]["T"] > 0
+
+
+def test_twenty_non_finite_gradients_in_a_row_in_one_thread_stop_the_run_and_a_finite_one_starts_the_count_again(
+        tmp_path):
+    run, nan, inf = msc.Run("run", CueEnv, tiny_config(tmp_path)), float("nan"), float("inf")
+    assert msc.MAX_BAD_UPDATES == 20
+    assert not any(run.finite_gradient(0, "c", nan) for _ in range(19))
+    assert run.finite_gradient(0, "c", 3.5)                       # finite: applied, and thread 0 counts from 0
+    for _ in range(19):                                             # 19 more in thread 0, 19 in thread 2: no stop
+        assert not run.finite_gradient(0, "c", inf) and not run.finite_gradient(2, "s", nan)
+    with pytest.raises(FloatingPointError, match="^20 non-finite gradients in a row$"):
+        run.finite_gradient(0, "c", nan)
+    assert run.bad_updates == {"c": 39, "s": 19}                    # every one skipped is counted, by task
 
 
 def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
@@ -1020,7 +1045,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     args = msc.parse_args(["--resume", config["run_dir"], "--steps", "400"])
     resumed, state = msc.resume_config(args)
     assert resumed["resumes"] == 1 and resumed["lr_heads"] == config["lr_heads"]
-    run = msc.new_run(resumed, CueEnv, state)
+    run = msc.Run("run", CueEnv, resumed, state)
     for name in run.shared:                                       # model and RMSProp statistics restored
         assert torch.equal(run.shared[name], saved["params"][name])
         assert torch.equal(run.optimizers[name].g, saved["rmsprop_g"][name])
@@ -1133,15 +1158,42 @@ def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, mo
             return super().step(action)
 
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 0.5)
-    counters, _ = msc.train(config, make_env=SlowEnv)
+    monkeypatch.setattr(msc, "TICK_SECONDS", 0.02)            # a timer never started again would save every tick
+    saves, save = [], msc.save_checkpoint
+    monkeypatch.setattr(msc, "save_checkpoint", lambda run: (saves.append(time.time()), save(run))[1])
+    counters, run = msc.train(config, make_env=SlowEnv)
     during = sorted(seen.values())
     assert len(during) >= 2 and 0 < during[0] < during[-1] < counters["T"], (during, counters)
+    gaps = np.diff(saves[:-1])                                # the timed ones; the last is the end's
+    assert len(gaps) >= 1 and gaps.min() >= 0.45, saves
+    # the last checkpoint holds the run as it ended: its counters, weights, RMSProp statistics, RNG states
+    state = torch.load(where[0], weights_only=True)
+    assert state["counters"] == counters and counters["c"] >= 400 and counters["s"] >= 400
+    assert counters["T"] == counters["c"] + counters["s"] and state["config"] == config
+    for name in ("perception", "c", "s"):
+        assert torch.equal(state["params"][name], run.shared[name])
+        assert torch.equal(state["rmsprop_g"][name], run.optimizers[name].g) and state["rmsprop_g"][name].sum() > 0
+    assert sorted(state["rng_states"]) == [0, 1, 2, 3] and 0 < state["elapsed"] < 120
+    for i, generator in run.generators.items():               # each thread's action sampling goes on from there
+        assert torch.equal(state["rng_states"][i], generator.get_state())
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 300.0)     # the default: none within a short run
     seen.clear()
     config = tiny_config(tmp_path, "--steps", "100", name="default")
     where[0] = os.path.join(config["run_dir"], "checkpoint.pt")
     msc.train(config, make_env=SlowEnv)
     assert not seen
+
+
+def test_resuming_a_finished_run_says_so_and_changes_nothing_but_its_lock(tmp_path, small_run, capsys):
+    run_dir = copy_of(small_run, tmp_path)
+    before = {name: open(os.path.join(run_dir, name), "rb").read() for name in os.listdir(run_dir)}
+    T = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["counters"]["T"]
+    for steps in ([], ["--steps", "200"], ["--steps", "150"]):      # its own budget, or less: nothing to train
+        assert msc.main(["--resume", run_dir, *steps]) == 0
+        assert capsys.readouterr().out == f"{run_dir} has finished at T={T}; a larger --steps trains it on\n"
+    after = {name: open(os.path.join(run_dir, name), "rb").read() for name in os.listdir(run_dir)}
+    assert after.keys() - {"trainer.lock"} == before.keys() - {"trainer.lock"}
+    assert all(after[name] == before[name] for name in before if name != "trainer.lock")
 
 
 def test_committed_agents_still_load_and_play_the_episodes_they_played_before():
@@ -1177,8 +1229,12 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
     config = {"run_dir": copy_of(small_run, tmp_path)}
     monkeypatch.setattr(msc, "DoomTask", CueEnv)                    # evaluation's games
     ckpt = os.path.join(config["run_dir"], "checkpoint.pt")
+    n = msc.TASKS["c"]["n_actions"]
+    head = torch.zeros((n + 1) * (msc.LSTM_SIZE + 1))          # c's head: weights (n + 1) x 256, then n + 1 biases
+    head[-(n + 1)] = 50.0                                       # action 0's logit 50, every other 0: always action 0
+    always_0 = checkpoint_with(small_run, tmp_path / "always0.pt", params={"c": head})
     out = tmp_path / "table.csv"
-    assert msc.main(["--eval", ckpt, ckpt, "--episodes", "4", "--out", str(out)]) == 0
+    assert msc.main(["--eval", ckpt, always_0, "--episodes", "4", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "Collect Medkits: 4 episodes" in printed and printed.count("c+s") == 2
     rows = list(csv.DictReader(open(out)))
@@ -1191,6 +1247,15 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
     for row in rows:
         rewards = [float(e["reward"]) for e in episodes if e["checkpoint"] == row["checkpoint"]][:4]
         assert sum(rewards) / 4 == pytest.approx(float(row["reward_mean"]), abs=1e-3)
+    # the second row is the second agent's: always action 0 earns 100 for each of an episode's 8 cues that is 0,
+    # the cues drawn by hand from the episode's seed (CueEnv: one at the reset, one after each step but the last)
+    by_hand = []
+    for e in episodes[4:]:
+        rng = np.random.default_rng(int(e["seed"]))
+        by_hand.append(100.0 * sum(int(rng.integers(n)) == 0 for _ in range(8)))
+        assert e["checkpoint"] == always_0 and float(e["reward"]) == by_hand[-1]
+    assert float(rows[1]["reward_mean"]) == pytest.approx(np.mean(by_hand)) and rows[1]["checkpoint"] == always_0
+    assert [e["reward"] for e in episodes[:4]] != [e["reward"] for e in episodes[4:]]   # two agents, two rows
     assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
     table = out.read_bytes()
     code = msc.main(["--eval", ckpt, "--out", str(out)])                       # never overwrites a table
@@ -1220,20 +1285,30 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
     os.remove(plain)
     assert msc.episode_rows(config["run_dir"]) == rows and len(rows) > 10
     assert msc.main(["--plot", config["run_dir"], "--out", str(tmp_path / "again.png")]) == 0
+    # resumed after that: a new episodes.csv beside the .gz; both are read, the compressed first
+    later = [dict(r, T=str(int(r["T"]) + 10 ** 6)) for r in rows[:3]]
+    with open(plain, "w", newline="") as f:
+        writer = csv.DictWriter(f, msc.CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(later)
+    assert msc.episode_rows(config["run_dir"]) == rows + later
+    assert msc.main(["--plot", config["run_dir"], "--out", str(tmp_path / "both.png")]) == 0
 
 
 def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monkeypatch):
     monkeypatch.setattr(msc.time, "time", lambda: 1000.0)
-    run = msc.new_run(msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "none", "--steps", "2000",
-                                                       "--threads", "2"])), CueEnv)
-    run.counters.update(T=500, s=500)
+    # s with c, a thread each: Threshold 1,000 each, 2,000 steps in all; T, T_s and T_c all different
+    run = msc.Run("run", CueEnv, msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "c", "--steps", "1000",
+                                                                  "--threads", "2"])))
+    run.counters.update(T=500, s=300, c=200)
     # 300 steps in the last 60 s (5/s): 1500 left take 300 s; the last 10 s ran at 50/10 = 5 steps/s too
     line, point, curves = msc.status_line(run, 900.0, [(940.0, 200), (990.0, 450)])
     assert point == (1000.0, 500)
     assert "T=500 25.0% 5m00s left 5 steps/s 20 frames/s" in line, line
-    # the same numbers as curves (--tensorboard): the rates at a quarter of the 2,000 steps, by hand
+    assert "| s: T_i=300 lr=7.03e-03 R=- | c: T_i=200 lr=8.02e-03 R=-" in line, line
+    # the same numbers as curves (--tensorboard): eta^p at a quarter of T's 2,000, eta_s at 0.3, eta_c at 0.2, by hand
     assert curves == pytest.approx({"agent steps per s": 5.0, "learning rate/perception": 1e-3 - 0.25 * 9e-4,
-                                    "learning rate/s": 1e-2 - 0.25 * 9.9e-3})
+                                    "learning rate/s": 1e-2 - 0.3 * 9.9e-3, "learning rate/c": 1e-2 - 0.2 * 9.9e-3})
     assert msc.duration(3725) == "1h02m" and msc.duration(59.6) == "1m00s" and msc.duration(42) == "42s"
 
 
@@ -1413,6 +1488,29 @@ def test_eval_records_the_episode_it_plays(tmp_path, monkeypatch, capsys):
     assert "exists" in refused(monkeypatch, capsys, "--eval", run_dir / "checkpoint.pt", "--record", movie,
                                "--out", tmp_path / "x.csv")
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_recording_stops_at_its_step_cap_across_episodes(tmp_path, small_run, monkeypatch, capsys):
+    class ShownCueEnv(CueEnv):
+        @property
+        def screen(self):                                # the screen a player sees: grey level 20 x step
+            return np.full((120, 160), 20 * self.t, np.uint8)
+
+    monkeypatch.setattr(msc, "DoomTask", ShownCueEnv)
+    monkeypatch.setattr(msc, "RECORD_MAX_STEPS", 12)
+    movie = tmp_path / "c.webp"
+    assert msc.main(["--eval", os.path.join(small_run, "checkpoint.pt"), "--episodes", "3", "--record", str(movie),
+                     "--out", str(tmp_path / "c.csv")]) == 0
+    assert f"recording: {movie} (the first 12 agent steps of 2 episodes, " in capsys.readouterr().out
+    from PIL import Image
+    with Image.open(movie) as image:                     # all 8 steps of episode 1, the first 4 of episode 2
+        assert image.n_frames == 12
+        levels = []
+        for k in range(12):
+            image.seek(k)
+            levels.append(round(float(np.asarray(image.convert("L"))[:120].mean()) / 20))
+    assert levels == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3], levels
+    assert len(list(csv.DictReader(open(tmp_path / "c.episodes.csv")))) == 3   # all 3 episodes still played
 
 
 def test_benchmark_prints_a_parseable_line(capsys):
@@ -2059,11 +2157,15 @@ def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_an
         assert result.returncode == 2 and len(result.stderr.splitlines()) == 1 and words in result.stderr, \
             (args, grid, result.stderr)
         assert not (tmp_path / "rows").exists()
+    for jobs in ("0", "2x"):                              # rows at once: a positive integer
+        result = experiments(env=dict(settings, JOBS=jobs))
+        assert result.returncode == 2 and result.stderr == f"experiments.sh: JOBS must be a positive integer, not '{jobs}'\n"
+        assert not (tmp_path / "rows").exists()
 
 
 def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(tmp_path):
     import fcntl
-    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:300:1", "THREADS": "2"}
+    settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:300:1", "THREADS": "2", "EVALUATE": "s", "EPISODES": "2"}
     command = experiments("--list", env=settings).stdout.splitlines()[0]
     run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=140,   # noqa: E731
                                  env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep
@@ -2078,11 +2180,27 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
     assert first.returncode == 0 and (row / "row.txt").is_file(), first.stdout + first.stderr
     assert (tmp_path / "rows" / "s+none-seed1.log").is_file() and (row / "episodes.csv.gz").is_file()
     assert "T_s" in (row / "row.txt").read_text() and not (row / "checkpoint.pt").exists()
-    assert sorted(os.listdir(row)) == ["config.json", "episodes.csv.gz", "row.txt"]
+    assert sorted(os.listdir(row)) == ["agent.pt", "config.json", "episodes.csv.gz", "eval.csv", "eval.episodes.csv",
+                                       "eval.txt", "row.txt"]
+    # an EVALUATE target's row is evaluated: EPISODES episodes of its agent, with EVAL_SEED's default 100
+    evaluation = next(csv.DictReader(open(row / "eval.csv")))
+    T = int(dict(line.split(" ", 1) for line in (row / "row.txt").read_text().splitlines())["agent_steps"])
+    assert evaluation["episodes"] == "2" and evaluation["steps"] == str(T) and evaluation["checkpoint"] == str(row / "agent.pt")
+    assert [e["seed"] for e in csv.DictReader(open(row / "eval.episodes.csv"))] == [
+        str(np.random.SeedSequence([100, k]).generate_state(1)[0]) for k in (0, 1)]
     before = (row / "row.txt").stat().st_mtime_ns
     again = run()                                       # finished: nothing is done the second time
     assert again.returncode == 0 and "msc_a3c.py" not in again.stdout and (row / "row.txt").stat().st_mtime_ns == before
     assert sorted(os.listdir(tmp_path / "rows")) == ["s+none-seed1", "s+none-seed1.lock", "s+none-seed1.log"]
+    # a row stopped before its first checkpoint (its folder holds config.json alone) resumes from T = 0
+    stopped = tmp_path / "stopped" / "s+none-seed1"
+    config = msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "none", "--steps", "300", "--seed", "1",
+                                             "--threads", "2", "--run-dir", str(stopped)]))
+    stopped.mkdir(parents=True)
+    (stopped / "config.json").write_text(json.dumps(config, indent=2))
+    resumed = experiments("--row", "0", env=dict(settings, OUT=str(tmp_path / "stopped")))
+    assert resumed.returncode == 0 and f"--resume {stopped} --steps 300" in resumed.stdout, resumed.stdout
+    assert (stopped / "row.txt").is_file() and json.loads((stopped / "config.json").read_text())["resumes"] == 0
 
 
 @pytest.mark.skipif(not all(shutil.which(t) for t in ("sbatch", "sinfo", "slurmctld", "slurmd", "munged"))
