@@ -690,8 +690,9 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     assert sorted(run.slots.free) == [0, 1] and counters["c"] > 1000 and counters["s"] > 1000
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
-    # one CueEnv episode per turn: served in arrival order, every thread gets about the same number
-    assert per_thread.min() > 0 and per_thread.max() - per_thread.min() <= 3, per_thread
+    # one CueEnv episode per turn: served in arrival order, every thread gets about the same number (about 31;
+    # the other test worker's load can delay a thread's return to the queue: 29 to 34 seen once in CI)
+    assert per_thread.min() > 0 and per_thread.max() - per_thread.min() <= 6, per_thread
 
     config = tiny_config(tmp_path, "--threads", "8", "--steps", "1000000000", name="stopped")
     sent, lock = [], threading.Lock()
