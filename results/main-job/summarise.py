@@ -55,8 +55,7 @@ def main(run_dir):
               f"{faults(end[4])}")
     print(f"wall time {total / 3600:.2f} h")
     ticks = [r for run in runs for r in run if "(mean)" not in r[4]]
-    T = np.array([t[1] for t in ticks])
-    final = T[-1]
+    final = ticks[-1][1]
     print("agent steps/s by tenth of the final T (mean of the 10 s lines), and rss (MB) at its end:")
     for k in range(10):
         inside = [t for t in ticks if k * final / 10 < t[1] <= (k + 1) * final / 10]
