@@ -43,8 +43,11 @@ def faults(line):
 
 def main(run_dir):
     log = next(p for p in (run_dir + ".log", run_dir + ".log.gz") if os.path.isfile(p))
-    runs, other = parts(read(log))
-    total = 0
+    lines = read(log)
+    runs, other = parts(lines)
+    resumed = [int(m[1]) for m in (re.search(r"resumed at T=(\d+)", line) for line in lines if line.startswith("run folder"))
+               if m] + [None]                         # a part's successor starts from its last checkpoint
+    total, kept = 0, []
     print(f"{log}: {len(runs)} part(s)")
     for k, run in enumerate(runs):
         ticks = [r for r in run if "(mean)" not in r[4]]
@@ -53,8 +56,14 @@ def main(run_dir):
         print(f"  part {k + 1}: {end[0] / 3600:.2f} h, T {ticks[0][1]:,} (first line) to {end[1]:,}, "
               f"mean {'%d' % end[2] if '(mean)' in end[4] else '?'} agent steps/s, rss {ticks[0][3]} to {end[3]} MB, "
               f"{faults(end[4])}")
-    print(f"wall time {total / 3600:.2f} h")
-    ticks = [r for run in runs for r in run if "(mean)" not in r[4]]
+        cut = resumed[k]
+        if cut is not None and end[1] > cut:          # stopped uncleanly: the steps past its checkpoint were lost
+            last = max((t[0] for t in ticks if t[1] <= cut), default=0)
+            print(f"    lost: T {cut:,} to {end[1]:,} ({end[1] - cut:,} agent steps, about {end[0] - last} s), "
+                  f"past the checkpoint part {k + 2} resumed from")
+        kept += [t for t in ticks if cut is None or t[1] <= cut]
+    print(f"wall time {total / 3600:.2f} h (lost steps included)")
+    ticks = kept
     final = ticks[-1][1]
     print("agent steps/s by tenth of the final T (mean of the 10 s lines), and rss (MB) at its end:")
     for k in range(10):
