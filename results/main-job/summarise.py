@@ -53,9 +53,10 @@ def main(run_dir):
         ticks = [r for r in run if "(mean)" not in r[4]]
         end = run[-1]
         total += end[0]
+        rate = (f"{end[2]}" if "(mean)" in end[4] else       # no closing line: the rate between its first and last
+                f"{(end[1] - ticks[0][1]) / max(end[0] - ticks[0][0], 1):.0f} (its status lines)")
         print(f"  part {k + 1}: {end[0] / 3600:.2f} h, T {ticks[0][1]:,} (first line) to {end[1]:,}, "
-              f"mean {'%d' % end[2] if '(mean)' in end[4] else '?'} agent steps/s, rss {ticks[0][3]} to {end[3]} MB, "
-              f"{faults(end[4])}")
+              f"mean {rate} agent steps/s, rss {ticks[0][3]} to {end[3]} MB, {faults(end[4])}")
         cut = resumed[k]
         if cut is not None and end[1] > cut:          # stopped uncleanly: the steps past its checkpoint were lost
             last = max((t[0] for t in ticks if t[1] <= cut), default=0)
@@ -73,12 +74,23 @@ def main(run_dir):
                   f"rss {inside[-1][3]} MB")
     monitor = os.path.join(os.path.dirname(run_dir), "monitor-" + os.path.basename(run_dir) + ".txt")
     if os.path.isfile(monitor):
-        rows = [dict(f.split("=", 1) for f in line.split()[1:]) for line in read(monitor) if "trainer_rss" in line]
+        starts, rows = [], []                         # the monitor's minutes, cut where a trainer starts
+        for line in read(monitor):
+            if "trainer_rss" not in line:
+                continue
+            row = dict(f.split("=", 1) for f in line.split()[1:])
+            if row["engines"] == "0":
+                starts.append(len(rows))
+            else:
+                rows.append(row)
+        cuts = sorted(set([0] + starts + [len(rows)]))
         stamps = {r["checkpoint_mtime"] for r in rows} - {"-"}
-        print(f"monitor ({len(rows)} minutes): trainer rss {rows[0]['trainer_rss']} to {rows[-1]['trainer_rss']} "
-              f"MB (max {max(int(r['trainer_rss']) for r in rows)}), engines' rss {rows[0]['engines_rss']} to "
-              f"{rows[-1]['engines_rss']} MB (max {max(int(r['engines_rss']) for r in rows)}), engines "
-              f"{sorted({r['engines'] for r in rows})}, checkpoints seen {len(stamps)}")
+        print(f"monitor ({len(rows)} minutes with engines running, {len(stamps)} checkpoints seen), by part:")
+        for a, b in zip(cuts, cuts[1:]):
+            part = rows[a:b]
+            print(f"  trainer rss {part[0]['trainer_rss']} to {part[-1]['trainer_rss']} MB (max "
+                  f"{max(int(r['trainer_rss']) for r in part)}), engines' rss {part[0]['engines_rss']} to "
+                  f"{part[-1]['engines_rss']} MB, {len(part)} minutes, engines {sorted({r['engines'] for r in part})}")
     print(f"{len(other)} other line(s):")
     for line in other:
         print("  " + line)
