@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import types
+import warnings
 
 import numpy as np
 import pytest
@@ -1843,6 +1844,30 @@ def shared_memory_of(engines):
     return files
 
 
+START_SECONDS = 40                      # a command's games start in 2-4 s here, loaded or not
+
+
+def stalled_start(proc, games):
+    """None once `proc` says "game started" `games` times; after START_SECONDS without, what it printed, its
+    threads' stacks (faulthandler on SIGUSR2) and its children (ps), to say where it stalled."""
+    lines, started = [], threading.Event()
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if sum("game started" in line for line in lines) == games:
+                started.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if started.wait(START_SECONDS):
+        return None
+    proc.send_signal(signal.SIGUSR2)
+    time.sleep(2)
+    children = subprocess.run(["ps", "-o", "pid,stat,wchan:32,etime,args", "--ppid", str(proc.pid)],
+                              capture_output=True, text=True).stdout
+    return "".join(lines) + children
+
+
 HARD_DEATH = {"SIGKILL": lambda proc: proc.send_signal(signal.SIGKILL),
               "segfault": lambda proc: proc.send_signal(signal.SIGSEGV),   # Python's default: die at once
               "os._exit": lambda proc: proc.send_signal(signal.SIGUSR1)}      # the trainer calls os._exit
@@ -1858,16 +1883,25 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
     # The command line, which says on stderr when each game has started (and told the cleaner of its engine);
     # SIGUSR1: a crash of the trainer's own making.
-    argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); import msc_a3c; "
+    # SIGUSR2: every thread's stack on stderr (faulthandler), should a start-up stall.
+    argv = [sys.executable, "-c", "import faulthandler, os, signal, sys; sys.path.insert(0, sys.argv[1]); "
+            "import msc_a3c; faulthandler.register(signal.SIGUSR2, all_threads=True); "
             "signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); init = msc_a3c.DoomTask.__init__; "
             "msc_a3c.DoomTask.__init__ = lambda *a: (init(*a), print('game started', file=sys.stderr, flush=True))[0]; "
             "sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
     bystander = battle_game()                 # another program's engine: it must be left alone
     bystanders = engine_pids(os.getpid())
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    proc = None
     try:
-        for _ in range(2):                            # both games
-            lines_until(proc.stderr, "game started")
+        for attempt in (1, 2):                # a start-up that stalls (once in many CI runs) is not this test's subject
+            proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+            stalled = stalled_start(proc, games=2)
+            if not stalled:
+                break
+            proc.kill()
+            proc.wait()
+            assert attempt == 1, f"the command's games did not start, twice: {stalled}"
+            warnings.warn(f"the command's games did not start in {START_SECONDS} s; started it again: {stalled}")
         engines = engine_pids(proc.pid)
         files = shared_memory_of(engines)
         assert len(engines) == 2 and all(os.path.exists(f) for f in files), (engines, files)
@@ -1882,7 +1916,7 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
         assert surviving(bystanders, wait=0) == bystanders and all(os.path.exists(f)
                                                                     for f in shared_memory_of(bystanders))
     finally:
-        if proc.poll() is None:                   # a failed check: leave no trainer behind
+        if proc is not None and proc.poll() is None:   # a failed check: leave no trainer behind
             proc.kill()
             proc.wait()
         bystander.close()
