@@ -2,7 +2,7 @@
 # every 60 s: UTC time, trainer rss (MB), engines' total rss (MB), engine count, checkpoint mtime, MemAvailable (MB)
 RUN=$1; OUT=$2
 while true; do
-  pid=$(ps -eo pid=,args= | grep -F "msc_a3c.py" | grep -F "$RUN" | grep -v grep | awk "{print \$1}" | head -1)
+  pid=$(ps -eo pid=,args= | grep -F "msc_a3c.py" | grep -F "$RUN" | grep -v -e grep -e "--eval" | awk "{print \$1}" | head -1)
   [ -z "$pid" ] && { echo "$(date -u +%FT%TZ) no trainer" >> $OUT; sleep 60; continue; }
   trss=$(awk '/VmRSS/{print int($2/1024)}' /proc/$pid/status 2>/dev/null)
   erss=$(ps -C vizdoom -o rss= | awk '{s+=$1} END{print int(s/1024)}')
