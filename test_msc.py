@@ -1596,20 +1596,29 @@ def start_training(run_dir, threads="2", steps="1000000", patch="", tasks=("s", 
     return proc
 
 
-def lines_until(stream, words, seconds=60):
-    """The lines read from `stream` up to and including the first that holds `words`, or any of a tuple of them (a
-    test fails without it)."""
+def read_until(stream, words, seconds, times=1):
+    """Read `stream` in a thread until `times` lines have held `words` (or any of a tuple of them), for at most
+    `seconds` -> whether they came, and the lines read so far (up to and including the last such line)."""
     lines, found = [], threading.Event()
 
     def read():
+        seen = 0
         for line in stream:
             lines.append(line)
-            if any(w in line for w in ((words,) if isinstance(words, str) else words)):
+            seen += any(w in line for w in ((words,) if isinstance(words, str) else words))
+            if seen == times:
                 found.set()
                 return
 
     threading.Thread(target=read, daemon=True).start()
-    assert found.wait(seconds), f"no line with {words!r} in {seconds} s: {''.join(lines)}"
+    return found.wait(seconds), lines
+
+
+def lines_until(stream, words, seconds=60):
+    """The lines read from `stream` up to and including the first that holds `words`, or any of a tuple of them (a
+    test fails without it)."""
+    found, lines = read_until(stream, words, seconds)
+    assert found, f"no line with {words!r} in {seconds} s: {''.join(lines)}"
     return lines
 
 
@@ -1850,16 +1859,8 @@ START_SECONDS = 40                      # a command's games start in 2-4 s here,
 def stalled_start(proc, games):
     """None once `proc` says "game started" `games` times; after START_SECONDS without, what it printed, its
     threads' stacks (faulthandler on SIGUSR2) and its children (ps), to say where it stalled."""
-    lines, started = [], threading.Event()
-
-    def read():
-        for line in proc.stderr:
-            lines.append(line)
-            if sum("game started" in line for line in lines) == games:
-                started.set()
-
-    threading.Thread(target=read, daemon=True).start()
-    if started.wait(START_SECONDS):
+    started, lines = read_until(proc.stderr, "game started", START_SECONDS, times=games)
+    if started:
         return None
     proc.send_signal(signal.SIGUSR2)
     time.sleep(2)
