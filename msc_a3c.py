@@ -317,6 +317,7 @@ import io
 import json
 import re
 import resource
+import select
 import signal
 import sys
 import tempfile
@@ -335,9 +336,10 @@ STATUS_SECONDS = 10
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
 CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
-MAX_GAME_STARTS = 5            # failed starts in a row before a task gives up
+MAX_GAME_STARTS = 5            # failed or stalled starts in a row of a thread before the run gives up
 STALL_SECONDS = 30             # an engine call unanswered this long: its engine is gone (watch_engines)
 STOP_STALL_SECONDS = 5         # the same while the run stops, every other thread leaving at its next step
+JOIN_TICKS = 80                # run_workers' ticks (20 s) for the threads to leave once the run stops; then left
 TICK_SECONDS = 0.25            # run_workers' loop: the watchdog, the status line and the checkpoint timer
 MAX_BAD_UPDATES = 20           # non-finite gradients in a row before the run stops
 SAME_SIGNAL_SECONDS = 0.5      # a stop signal this soon after the first repeats it; later ones quit at once
@@ -351,6 +353,9 @@ PLOT_SMOOTH = 20               # episodes in the plots' moving average
 PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
 ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
+CLEANER_SECONDS = 0.1          # how often the cleaner looks for the trainer's new engines
+ENGINE_MB = 50                 # the least an engine takes (resident memory; Shoot's at start): --threads' bound
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
 # What a dying or dead engine raises; the worker restarts its game on any of these.
@@ -378,11 +383,10 @@ def compiled(fn):
 
 
 # --- Tasks and games -------------------------------------------------------
-# A task is a ViZDoom config file: its map (doom_scenario_path), buttons (the head's actions),
-# timeout and rewards. TASKS adds what a cfg cannot say: a title, the maps of random starts, the
-# reward scale, the measures logged and drawn (curve: c and cn by survival, since their reward holds
-# the medkit bonus), and what counts as a pickup: a rise between steps of a game variable (c and cn:
-# health, i.e. a medkit). --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] defines more (define_task).
+# A task is a ViZDoom config: its map (doom_scenario_path), buttons (the head's actions), timeout and rewards. TASKS
+# adds what a cfg cannot say: a title, the maps of random starts, the reward scale, the measures logged and drawn
+# (curve: c and cn by survival, their reward holding the medkit bonus), and what counts as a pickup: a step's rise of a
+# game variable (c and cn: health, a medkit). --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] adds more (define_task).
 BUILT_IN = {
     "battle": dict(title="Battle", cfg="battle.cfg", maps=tuple(f"MAP{i:02d}" for i in range(1, 9)),
                    reward_scale=1.0, measures=("health", "kills", "items"), curve="reward"),
@@ -417,8 +421,7 @@ def read_cfg(path):
     if not loaded:
         detail = warning.split('". ', 1)[-1]        # after 'WARNING! Loading config from: "PATH".'
         raise ValueError(f"ViZDoom cannot load {path}: {detail}")
-    # ViZDoom resolves doom_scenario_path against the cfg's folder; a bare name may also be a stock map.
-    wad = game.get_doom_scenario_path()
+    wad = game.get_doom_scenario_path()  # ViZDoom resolves it from the cfg's folder; a bare name may be a stock map
     if wad and not os.path.isfile(wad):
         stock = os.path.join(vizdoom.scenarios_path, os.path.basename(wad))
         wad = stock if os.path.isfile(stock) else wad
@@ -446,8 +449,7 @@ TASKS = {name: task_from_cfg(spec, os.path.join(SCENARIOS, spec["cfg"])) for nam
 def define_task(name, cfg, scale=1.0, digests=None, pickups=None):
     """--task NAME=PATH.cfg[:SCALE][:pickups=REWARD]: add the cfg's task to TASKS, measured by health, kills and
     items; digests: the sha256 of cfg and map that a run recorded, which they must still have -> its task_defs."""
-    # Items: ViZDoom's counter (0 on a map without counted items), or with pickups the rises of health or
-    # bullets, each paying REWARD raw.
+    # Items: ViZDoom's counter (0 on a map without any), or with pickups the rises of health or bullets, REWARD each.
     info = read_cfg(cfg)
     if info["wad"] is None or not os.path.isfile(info["wad"]):
         raise ValueError(f"{cfg} names no map that exists (doom_scenario_path: {info['wad']})")
@@ -465,8 +467,7 @@ def define_task(name, cfg, scale=1.0, digests=None, pickups=None):
 
 
 def restore_tasks(config):
-    """Define again the tasks a run defined (its config's task_defs), checking their files; exit 2 if not. A cfg
-    no longer where the run found it is looked for in scenarios/ (a run made in another clone of this project)."""
+    """Define again the tasks a run defined (its config's task_defs), checking their files; exit 2 if not."""
     def same(a, b):
         return {k: v for k, v in a.items() if k != "cfg"} == {k: v for k, v in b.items() if k != "cfg"}
     for name, definition in config.get("task_defs", {}).items():
@@ -475,8 +476,8 @@ def restore_tasks(config):
         if name in TASKS:
             fail(f"task {name!r} is defined twice, differently, by the checkpoints given")
         cfg, shipped = definition["cfg"], os.path.join(SCENARIOS, os.path.basename(definition["cfg"]))
-        if not os.path.isfile(cfg) and os.path.isfile(shipped):
-            cfg = shipped                              # its digest still has to match (define_task)
+        if not os.path.isfile(cfg) and os.path.isfile(shipped):   # a run made in another clone of this project
+            cfg = shipped                              # scenarios/'s; its digest still has to match (define_task)
         try:
             define_task(name, cfg, definition["scale"], definition, definition.get("pickups"))
         except ValueError as error:
@@ -498,8 +499,7 @@ def preprocess(screen):
 
 
 class DoomTask:
-    """One ViZDoom game playing one task; an agent step repeats the action for m tics. medkit_bonus: raw reward
-    added whenever health rises (a medkit picked); the map's own reward when 0."""
+    """One ViZDoom game of one task; a step repeats its action m tics. medkit_bonus: raw reward per rise of health."""
     asked = answered = 0    # asked > answered while a step or reset waits on the engine (for good if it raised)
 
     def __init__(self, task, seed, medkit_bonus=0):
@@ -517,13 +517,8 @@ class DoomTask:
         os.makedirs(ENGINE_FOLDER, exist_ok=True)   # engines started at once race to make it, and a loser segfaults
         game.init()
         self.game = game
-        # Its engine process, by pid and start time, told to the engine cleaner if main started one (one write
-        # under PIPE_BUF: atomic among threads); an engine that died at once leaves only its files to clean.
-        instance_id = game.get_instance_id()
-        pid = engine_pid(instance_id)
-        self.engine = (pid, start_time(pid))
-        if ENGINE_CLEANER is not None:
-            os.write(ENGINE_CLEANER, f"{pid} {self.engine[1]} {instance_id}\n".encode())
+        self.engine = next(((pid, started) for pid, (started, instance) in engines_of(os.getpid()).items()
+                            if instance == game.get_instance_id()), (None, 0))   # by pid and start time (kill)
         self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
         self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
         self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
@@ -531,8 +526,7 @@ class DoomTask:
         self.rising = [getattr(vizdoom.GameVariable, v) for v in self.spec.get("pickup_variables", ())]
 
     def reset(self, seed=None):
-        """Start an episode (on a randomly chosen map name, for random starts) and return its first frame.
-        seed: the episode's own seed, which then decides it whatever the game played before (--eval)."""
+        """Start an episode (on a random map, for random starts) -> its first frame; seed (--eval): decides it alone."""
         self.asked += 1
         if seed is not None:
             self.game.set_seed(seed)
@@ -556,8 +550,7 @@ class DoomTask:
             levels = [self.game.get_game_variable(v) for v in self.rising]
             if any(now > before for now, before in zip(levels, self.levels)):   # only a pickup raises them
                 self.pickups += 1
-                # Deviation: c and cn pay a medkit bonus beside the map's reward for living (measured).
-                reward += self.pickup_reward
+                reward += self.pickup_reward  # Deviation (measured): a medkit bonus, beside the map's reward for living
             self.levels = levels
         if self.game.is_episode_finished():
             return reward, True, None
@@ -586,17 +579,21 @@ def training_games(config):
 
 
 # --- Engine processes: found, watched and never left behind ----------------
-def engine_pid(instance_id):
-    """The pid of this process's engine with +viz_instance_id `instance_id` (among every thread's children), or None."""
-    for thread in os.listdir(f"/proc/{os.getpid()}/task") if os.path.isdir("/proc") else ():   # Linux only
+def engines_of(parent):
+    """The vizdoom engines among a process's children (every thread's): pid -> (start time, +viz_instance_id)."""
+    engines, threads = {}, []
+    with contextlib.suppress(OSError):                # Linux only; or the process has gone
+        threads = os.listdir(f"/proc/{parent}/task")
+    for thread in threads:
         pids = []
-        with contextlib.suppress(OSError), open(f"/proc/{os.getpid()}/task/{thread}/children") as f:
+        with contextlib.suppress(OSError), open(f"/proc/{parent}/task/{thread}/children") as f:
             pids = f.read().split()
         for pid in pids:
-            with contextlib.suppress(OSError), open(f"/proc/{pid}/cmdline", "rb") as f:
-                if instance_id.encode() in f.read().split(b"\0"):
-                    return int(pid)
-    return None
+            with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as f:
+                words = f.read().split(b"\0")
+                if os.path.basename(words[0]) == b"vizdoom":
+                    engines[int(pid)] = (start_time(pid), words[words.index(b"+viz_instance_id") + 1].decode())
+    return engines
 
 
 def start_time(pid):
@@ -614,56 +611,59 @@ def kill_engine(pid, started):
 
 
 def start_engine_cleaner():
-    """Fork the engine cleaner (Linux) and return the pipe's end to which each DoomTask writes its engine."""
-    read, write = os.pipe()
+    """Fork the engine cleaner (Linux) and return the end of its pipe that this process holds until it ends."""
+    read, write, trainer = *os.pipe(), os.getpid()
     if os.fork() == 0:                     # the cleaner: plain Python only, no torch, no threads
         os.closerange(3, read)             # nothing but the pipe: not the run folder's lock, say
         os.closerange(read + 1, os.sysconf("SC_OPEN_MAX"))
         try:
-            engine_cleaner(read)
+            engine_cleaner(read, trainer)
         finally:
             os._exit(0)
     os.close(read)
     return write
 
 
-def engine_cleaner(pipe):
-    """When the trainer's pipe closes (however it died), SIGKILL its live engines (same pid, start time, name)."""
+def engine_cleaner(pipe, trainer):
+    """Note the trainer's engines every CLEANER_SECONDS, from their start-up on; when its pipe closes (however it
+    died), SIGKILL those still live (same pid, start time, name) and remove their shared memory."""
     # A session of its own, deaf to Ctrl-C and SIGTERM: what stops the trainer's group leaves it to clean up.
     os.setsid()
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
-    data = b"".join(iter(lambda: os.read(pipe, 4096), b""))        # until the trainer's end closes it
-    engines = [line.split() for line in data.decode().splitlines()]
-    for pid, started, _ in engines:
+    engines = {}
+    while not select.select([pipe], [], [], CLEANER_SECONDS)[0]:     # readable: closed, the trainer has gone
+        engines.update(engines_of(trainer))
+    for pid, (started, _) in engines.items():
         kill_engine(pid, started)
-    for _, _, instance_id in engines:      # ViZDoom's shared memory and its two message queues
+    for _, instance_id in engines.values():   # ViZDoom's shared memory and its two message queues
         for kind in ("SM", "MQCtr", "MQDoom"):
             with contextlib.suppress(OSError):
                 os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
 
 
 # --- Signals: one handler for the whole program ----------------------------
-# Its state, in one place: the run whose threads a first signal stops (run_workers sets it), the first signal
+# A stop is state, never an exception thrown into running code (which an `except` could eat): the first signal
 # and when it came, and whether a stopped run's last checkpoint is written (then there is nothing left to save).
-SIGNALS = types.SimpleNamespace(run=None, first=None, at=0.0, written=False)
+# Each phase of a command looks at it: stop_point between phases, run_workers every tick; main clears it.
+SIGNALS = types.SimpleNamespace(first=None, at=0.0, written=False)
 STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping; no table is written"}
 
 
 def on_signal(signum, _frame):
-    """Ctrl-C, SIGTERM, any command: the first stops the run's threads, or unwinds the main thread (Exit) where none
-    run; a repeat, or one once the last checkpoint is written, exits at once (the engine cleaner kills the engines)."""
+    """Ctrl-C, SIGTERM, any command: the first is recorded for the phase running; a repeat, or one once the last
+    checkpoint is written, exits at once (the engine cleaner kills the engines)."""
     now = time.time()
     if SIGNALS.written or SIGNALS.first is not None and now - SIGNALS.at >= SAME_SIGNAL_SECONDS:
         os._exit(128 + signum)
-    if SIGNALS.first is not None:             # within SAME_SIGNAL_SECONDS: timeout(1)'s echo of the first
-        return
-    SIGNALS.first, SIGNALS.at = signum, now
-    if SIGNALS.run is None:
-        raise Exit(None, 128 + signum)
-    SIGNALS.run.stop.set()
-    print(f"\n{signal.Signals(signum).name}: {STOPPING.get(SIGNALS.run.kind, 'stopping')} (again to quit at once)",
-          file=sys.stderr, flush=True)
+    if SIGNALS.first is None:                 # a repeat within SAME_SIGNAL_SECONDS: timeout(1)'s echo of the first
+        SIGNALS.first, SIGNALS.at = signum, now
+
+
+def stop_point():
+    """Between a command's phases: a signal since it began ends it here, with 128 + n."""
+    if SIGNALS.first is not None:
+        raise Exit(f"{signal.Signals(SIGNALS.first).name}: stopped", 128 + SIGNALS.first)
 
 
 # --- The run: the network compiled, shared weights, rollout slots, worker threads ---
@@ -685,8 +685,7 @@ class OneTask(nn.Module):
         lstm = self.lstm
         h, c = torch.lstm_cell(self.cnn(standardise(frames)), [state[0], state[1]],
                                lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
-        logits = self.head(h)[:, :-1]
-        return int(torch.multinomial(F.softmax(logits, 1), 1, generator=generator).item()), (h, c)
+        return int(torch.multinomial(F.softmax(self.head(h)[:, :-1], 1), 1, generator=generator).item()), (h, c)
 
 
 class CompiledNet(MasterSlaveNet):
@@ -797,6 +796,7 @@ class Run:
         self.rng_states, self.games, self.generators = resume.get("rng_states", {}), {}, {}
         self.lock, self.stop, self.errors, self.ready = threading.Lock(), threading.Event(), [], 0
         self.restarts, self.replace = collections.Counter(), collections.deque()   # by task; threads to start
+        self.failed_starts = collections.Counter()          # by thread: starts in a row that failed or stalled
         # Algorithm 1's globals (actor_learner's contract), from a config and a checkpoint's state.
         self.config, self.tasks, self.dir = config, tasks, config and config["run_dir"]
         if config:
@@ -810,7 +810,10 @@ class Run:
         self.thresholds = config["thresholds"] if config else {}
         self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
         n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(self.threads)) if config else 0
-        self.slots, self.local = RolloutSlots(n_slots), [local_network(tasks) for _ in range(n_slots)]
+        self.slots, self.local = RolloutSlots(n_slots), []
+        for _ in range(n_slots):                            # compiled one by one: a phase a stop ends (stop_point)
+            stop_point()
+            self.local.append(local_network(tasks))
         # status_line, finite_gradient, log_episode (train opens its files: episodes.csv, its writer, TensorBoard's),
         # the wall time across resumes, and the signal that stopped the run before its thresholds (main's status).
         self.total_steps, self.recent = sum(self.thresholds.values()), {t: collections.deque(maxlen=REWARD_WINDOW)
@@ -847,21 +850,20 @@ class Run:
 
 
 # --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
-def start_game(run, task, seed):
-    """A task's game, restarted up to MAX_GAME_STARTS times in a row if the engine fails to start."""
-    for attempt in range(1, MAX_GAME_STARTS + 1):
-        try:
-            return run.make_env(task, seed + attempt - 1)
-        except ENGINE_ERRORS as error:
-            if attempt == MAX_GAME_STARTS or run.stop.is_set():
-                raise RuntimeError(f"the {task} game failed to start {attempt} times: {error}") from error
-            time.sleep(0.5)
+class Starting:
+    """A game's start-up as watch_engines sees it, one engine call unanswered until the game is made. Its kill does
+    nothing: an engine that dies in its start-up crashes ViZDoom 1.3.2 (close() reads a state the start has not made;
+    test_msc.py shows it), so a stalled one is left, to the engine cleaner once the trainer has gone."""
+    asked, answered, kill = 1, 0, staticmethod(lambda: None)
 
 
 def worker(run, thread_id, replaced=False):
-    """A worker thread: its game and RNG (new seeds if it replaces one), then run.body. An engine that dies ends
-    it, and the runner starts another in its place (replace); any other error is recorded and stops the run."""
+    """A worker thread: its game, watched while it starts, and RNG (new seeds if it replaces one), then run.body. An
+    engine that dies ends it, and the runner starts another in its place (replace); any other error stops the run."""
     task = run.threads[thread_id]
+    # Signals go to the main thread; the engines started here inherit the mask, so that a terminal's Ctrl-C to the
+    # process group cannot kill one in its start-up (the crash above) or its step: the trainer ends them itself.
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     torch.set_num_threads(1)
     batch_scheduling()
     seed = run.seed + thread_id + (7919 * run.restarts[task] if replaced else 0)
@@ -869,14 +871,18 @@ def worker(run, thread_id, replaced=False):
     if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
         generator.set_state(run.rng_states[thread_id])
     run.generators[thread_id] = generator
+    starting = run.games[thread_id] = Starting()
     game = None
     try:
-        game = run.games[thread_id] = start_game(run, task, seed)
+        game = run.make_env(task, seed)
         with run.lock:
+            if run.games.get(thread_id) is not starting:   # left by watch_engines as stalled, and replaced
+                return
+            run.games[thread_id] = game
             run.ready += 1
         run.body(run, thread_id, task, game, generator)
     except ENGINE_ERRORS as error:                    # the rollout or episode in progress is dropped
-        if replace(run, thread_id, game):
+        if replace(run, thread_id, game or starting, f"{type(error).__name__}: {error}"):
             print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
                   file=sys.stderr, flush=True)
     except BaseException as error:                                    # noqa: BLE001 - reported by main
@@ -887,24 +893,33 @@ def worker(run, thread_id, replaced=False):
             game.close()
 
 
-def replace(run, thread_id, game):
+def replace(run, thread_id, game, why):
     """The one restart path: take `game` from its thread, once (its worker and the watchdog may both find it dead),
-    and unless the run stops queue a new worker in its place -> None if taken already, else whether queued."""
+    and unless the run stops queue a new worker in its place -> None if taken already, else whether queued. A start
+    that fails (`why`) MAX_GAME_STARTS times in a row stops the run."""
+    task = run.threads[thread_id]
     with run.lock:
         if run.games.get(thread_id) is not game:
             return None
         run.games[thread_id] = None                   # so the old thread leaves if it ever wakes
+        run.failed_starts[thread_id] = run.failed_starts[thread_id] + 1 if isinstance(game, Starting) else 0
+        if run.failed_starts[thread_id] >= MAX_GAME_STARTS:
+            run.errors.append(f"thread {thread_id}: the {task} game failed to start {MAX_GAME_STARTS} times in a "
+                              f"row: {why}")
+            run.stop.set()
         if run.stop.is_set():
             return False
-        run.restarts[run.threads[thread_id]] += 1
+        run.restarts[task] += 1
         run.replace.append(thread_id)
         return True
 
 
 def watch_engines(run, workers, seen):
-    """Replace the worker of any game whose engine has not answered for STALL_SECONDS; seen: thread -> (call, ticks)."""
+    """Replace the worker of any game whose engine has not answered a start, step or reset for STALL_SECONDS (a start:
+    up to MAX_GAME_STARTS times in a row); seen: thread -> (call, ticks)."""
     # A game whose engine was killed holding its message queue's lock waits for good (ViZDoom 1.3.2 raises nothing;
-    # results/robustness.md): its engine is killed and its thread left, a new rollout slot in place of any it holds.
+    # results/robustness.md), and so does a start whose engine never answers (ViZDoom has no deadline there): its
+    # engine is killed (a start's is left: Starting) and its thread left, a new rollout slot in place of any it holds.
     stopping = run.stop.is_set()
     limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
@@ -915,10 +930,12 @@ def watch_engines(run, workers, seen):
         seen[thread_id] = (call, ticks)
         if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
             continue
-        restarted = replace(run, thread_id, game)
+        start = isinstance(game, Starting)
+        restarted = replace(run, thread_id, game, f"its engine did not answer in {limit} s")
         if restarted is None:                         # its worker took it first, after an engine error
             continue
-        print(f"thread {thread_id} ({run.threads[thread_id]}): its engine has not answered for {limit} s; killing it"
+        print(f"thread {thread_id} ({run.threads[thread_id]}): its engine has not answered "
+              + ("its start for " if start else "for ") + f"{limit} s; " + ("leaving it" if start else "killing it")
               + (" and starting the thread again" if restarted else ""), file=sys.stderr, flush=True)
         if run.slots.forfeit(workers.pop(thread_id).ident):
             run.local.append(local_network(run.tasks))
@@ -927,37 +944,48 @@ def watch_engines(run, workers, seen):
 
 
 def run_workers(run, on_tick=None, on_end=None):
-    """A worker per thread; until all stop: watch engines, start replacements, on_tick every TICK_SECONDS; then
-    on_end. A signal sets run.stop; the ending is raised here once (a worker's error, or a signal)."""
+    """A worker per thread; until all leave or the run stops: watch engines, start replacements, on_tick every
+    TICK_SECONDS; then a join with a deadline, and on_end. The ending is raised here once (an error, or a signal)."""
     def start_worker(thread_id, replaced=False):
         thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
                                   name=f"worker-{thread_id}-{run.threads[thread_id]}")
         thread.start()
         return thread
 
+    def listen():
+        """A signal recorded since the last look (or before the runner began) stops the threads, once."""
+        if SIGNALS.first is not None and not run.stop.is_set():
+            run.stop.set()
+            print(f"\n{signal.Signals(SIGNALS.first).name}: {STOPPING.get(run.kind, 'stopping')} (again to quit at "
+                  f"once)", file=sys.stderr, flush=True)
+
     with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
         ctypes.CDLL(None).mallopt(-8, MALLOC_ARENAS)     # M_ARENA_MAX: 16 threads' arenas fragment, memory creeps
-    SIGNALS.run, SIGNALS.first, SIGNALS.written = run, None, False
-    workers, seen = {i: start_worker(i) for i in range(len(run.threads))}, {}
+    SIGNALS.written = False                           # this run's last checkpoint is not
+    listen()
+    workers, seen = {} if run.stop.is_set() else {i: start_worker(i) for i in range(len(run.threads))}, {}
     try:
-        while any(w.is_alive() for w in workers.values()) or run.replace:   # a worker queues its replacement first
+        # until every worker has left (a worker queues its replacement first) or the run stops
+        while (any(w.is_alive() for w in workers.values()) or run.replace) and not run.stop.is_set():
             while run.replace:
                 thread_id = run.replace.popleft()
                 workers[thread_id] = start_worker(thread_id, replaced=True)
             time.sleep(TICK_SECONDS)
+            listen()
             watch_engines(run, workers, seen)
             if on_tick:
                 on_tick()
     finally:
         run.stop.set()
-        while any(w.is_alive() for w in workers.values()):   # a join that still watches the engines
+        for _ in range(JOIN_TICKS):                   # a join that still watches the engines, and has a deadline
+            if not any(w.is_alive() for w in workers.values()):
+                break
             time.sleep(TICK_SECONDS)
             watch_engines(run, workers, seen)
-        try:
-            if on_end:                                # training's last checkpoint: a signal then changes nothing
-                on_end()
-        finally:
-            SIGNALS.run = None
+        if left := [w.name for w in workers.values() if w.is_alive()]:
+            run.errors.append(f"{', '.join(left)} did not stop {JOIN_TICKS * TICK_SECONDS:.0f} s after the run")
+        if on_end:                                    # training's last checkpoint: a signal then changes nothing
+            on_end()
     if run.errors:
         raise Exit(f"error: the {run.kind} stopped: {'; '.join(run.errors)}", 1)
     if SIGNALS.first and run.kind != "run":
@@ -990,16 +1018,16 @@ def status_line(run, started, history):
         curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
     for task in run.config["tasks"]:
         mean = f"{np.mean(run.recent[task]):.2f}" if run.recent[task] else "-"
-        lr = curves[f"learning rate/{task}"]
         faults = "".join(f" {name}={counts[task]}" for name, counts in
                          (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
-        parts.append(f"{task}: T_i={counters[task]} lr={lr:.2e} R={mean}{faults}")
+        parts.append(f"{task}: T_i={counters[task]} lr={curves[f'learning rate/{task}']:.2e} R={mean}{faults}")
     return " | ".join(parts), (now, T), curves
 
 
 def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = Run("run", make_env or training_games(config), config, resume_state)
+    stop_point()
     start = dict(run.counters)                        # the checkpoint's, or zero
     kept = cut_episodes(run.dir, start)
     csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
@@ -1038,8 +1066,7 @@ def train(config, make_env=None, resume_state=None):
         SIGNALS.written = True
 
     run_workers(run, on_tick, on_end)
-    line = status_line(run, started, [(started, start["T"])])[0]
-    print(line.replace(" steps/s", " steps/s (mean)", 1), flush=True)
+    print(status_line(run, started, [(started, start["T"])])[0].replace(" steps/s", " steps/s (mean)", 1), flush=True)
     print(f"checkpoint: {os.path.join(run.dir, 'checkpoint.pt')}", flush=True)
     return dict(run.counters), run
 
@@ -1193,8 +1220,7 @@ def play_episodes(run, thread_id, task, game, generator):
             reward, done, frame = game.step(action)
             total, length = total + reward, length + 1
             if not done:
-                frames[0, :-1] = frames[0, 1:].copy()
-                frames[0, -1] = frame
+                frames[0, :-1], frames[0, -1] = frames[0, 1:].copy(), frame
         if done:
             run.results[episode] = {"episode": episode + 1, "seed": own_seed, "reward": total, "length": length,
                                     **game.measures()}
@@ -1240,6 +1266,7 @@ def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1)
         kind = task + ("+" + row["subtasks"] if row["subtasks"] != "none" else " (A3C)")
         name = f"{kind}, {os.path.basename(os.path.dirname(os.path.abspath(row['checkpoint'])))}, T={row['steps']}"
         print(f"{name:60s} " + " ".join(f"{row[m + '_mean']:8.2f} +- {row[m + '_std']:<4.2f}" for m in measures))
+    stop_point()
     for path, table in ((episodes_path(out), played), (out, rows)):   # the table last: its file says "done"
         text = io.StringIO()
         writer = csv.DictWriter(text, list(table[0]))
@@ -1314,8 +1341,7 @@ def episode_rows(run_dir):
 
 
 def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None):
-    """Each task's curve measure (moving average) against T_i, a panel per task of `tasks` (default all): a line
-    per kind of run (target and subtasks); several seeds: their mean with a band from lowest to highest."""
+    """A panel per task of `tasks` (default all): its curve measure (moving average) by T_i, a line per kind of run."""
     groups = {}
     for run_dir in run_dirs:
         rows, config = episode_rows(run_dir), run_config(run_dir)
@@ -1467,6 +1493,12 @@ def parse_args(argv):
         fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
     if args.task and (args.eval or args.plot):
         fail("--task defines a task to train; --eval and --plot take the runs' own definitions")
+    for option in ("run_dir", "resume", "out", "record"):
+        if getattr(args, option) == "":
+            fail(f"--{option.replace('_', '-')} takes a path, not ''")
+    if args.threads and args.threads > most_threads():
+        fail(f"--threads {args.threads}: this machine can start at most {most_threads()} now (an engine of at least "
+             f"{ENGINE_MB} MB each in its available memory, and 4 processes each under its process limit)")
     if args.record is not None:
         if not args.eval or len(args.eval) != 1:
             fail("--record goes with --eval of one checkpoint")
@@ -1474,6 +1506,8 @@ def parse_args(argv):
             fail(f"--record writes an animated WebP; name it FILE.webp, not {args.record!r}")
         if os.path.exists(args.record):
             fail(f"{args.record} exists; choose another --record file")
+        if not os.access(os.path.dirname(os.path.abspath(args.record)), os.W_OK):
+            fail(f"--record {args.record}: its folder is not a folder this process can write in")
         if not optional("PIL.features", "--record", "pillow").check("webp"):
             fail("--record needs a pillow built with WebP (the PyPI wheels are)")
     if args.tensorboard and (args.eval or args.plot or args.benchmark):
@@ -1483,6 +1517,15 @@ def parse_args(argv):
     if args.plot:
         optional("matplotlib", "--plot", "matplotlib")
     return args
+
+
+def most_threads():
+    """The most worker threads this machine can start now: an engine (ENGINE_MB) each in its available memory, and 4
+    processes each (an engine's threads) under the user's process limit (-1: none)."""
+    processes, free = resource.getrlimit(resource.RLIMIT_NPROC)[0], math.inf
+    with contextlib.suppress(OSError, StopIteration, ValueError), open("/proc/meminfo") as f:   # Linux
+        free = int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) / 1024
+    return min(free // ENGINE_MB, processes // 4 if processes >= 0 else math.inf)
 
 
 def optional(module, option, package):
@@ -1554,13 +1597,11 @@ def parse_task_options(texts):
 
 def make_config(args):
     """Every setting of a run: the initial learning rates fixed, or with --lr-sample drawn from the seed (3.4)."""
-    target = args.target or TARGET
-    n_threads = args.threads or N_THREADS
+    target, n_threads = args.target or TARGET, args.threads or N_THREADS
     definitions = parse_task_options(args.task)
     subtasks = parse_tasks(target, ",".join(SUBTASKS) if args.subtasks is None else args.subtasks, n_threads)
     seed = 1 if args.seed is None else args.seed
-    steps = args.steps or DEFAULT_STEPS
-    tasks = [target] + subtasks
+    steps, tasks = args.steps or DEFAULT_STEPS, [target] + subtasks
     rng = np.random.default_rng(seed)
     lr_p = args.lr_perception or (log_uniform(rng) if args.lr_sample else LR_PERCEPTION)
     lr_heads = {t: args.lr_heads or (log_uniform(rng) if args.lr_sample else LR_HEADS) for t in tasks}
@@ -1605,8 +1646,7 @@ def resume_config(args):
             fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
     if args.steps is not None:                               # --steps may extend a finished run
         reached = config.get("schedules") or schedules(config)
-        config["steps"] = args.steps
-        config["thresholds"] = thresholds(config["target"], config["thread_tasks"], args.steps)
+        config.update(steps=args.steps, thresholds=thresholds(config["target"], config["thread_tasks"], args.steps))
         counters = state["counters"] if state else dict.fromkeys(["T", *config["tasks"]], 0)
         config["schedules"] = continued(reached, counters, schedules(config))
     config["tensorboard"] = config.get("tensorboard", False) or args.tensorboard   # on, once asked for
@@ -1617,8 +1657,9 @@ def resume_config(args):
 
 def main(argv=None):
     """The command line: every way a command ends is said here once, 0 or an Exit's status with its one line."""
+    SIGNALS.first, SIGNALS.at, SIGNALS.written = None, 0.0, False   # each command hears its own stop
     if argv is None:                          # the command line; a caller's own handlers are left alone
-        for s in (signal.SIGINT, signal.SIGTERM):
+        for s in STOP_SIGNALS:
             signal.signal(s, on_signal)
     try:
         return command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
@@ -1632,7 +1673,9 @@ def main(argv=None):
 
 
 def command(args, command_line):
-    """The one command the arguments give: every input checked before the engines' folder is made -> 0."""
+    """The one command the arguments give: every input checked before the engines' folder is made, a stop looked
+    at between phases (stop_point) -> 0."""
+    stop_point()
     if args.plot:
         if not args.out:
             fail("--plot needs --out FILE.png")
@@ -1650,15 +1693,16 @@ def command(args, command_line):
             return 0
     else:
         config, state = make_config(args), None
-        folder = config["run_dir"]
-        if not args.benchmark:                    # a folder holding only a lock (stopped as it was made) is taken over
-            if os.path.exists(folder) and not (os.path.isdir(folder) and set(os.listdir(folder)) <= {"trainer.lock"}):
-                fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
-            try:
-                os.makedirs(folder, exist_ok=True)
-            except OSError as error:
-                fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
-            lock = lock_run_folder(folder)
+    stop_point()
+    if not (args.eval or args.benchmark or args.resume):   # a folder holding only a lock (stopped as it was made)
+        folder = config["run_dir"]                          # is taken over
+        if os.path.exists(folder) and not (os.path.isdir(folder) and set(os.listdir(folder)) <= {"trainer.lock"}):
+            fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as error:
+            fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
+        lock = lock_run_folder(folder)
     try:
         os.makedirs(ENGINE_FOLDER, exist_ok=True)
     except OSError as error:
@@ -1667,6 +1711,9 @@ def command(args, command_line):
             os.rmdir(config["run_dir"])
         fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
              f"there ({error.strerror}); run from a writable folder")
+    if not (args.eval or args.benchmark):     # at once: a stop from here on leaves a folder that --resume continues
+        write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
+    stop_point()
     global ENGINE_CLEANER
     if command_line and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
@@ -1677,7 +1724,6 @@ def command(args, command_line):
     if args.benchmark:
         benchmark(config, args.benchmark)
         return 0
-    write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
     print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
           f"eta^p={config['lr_perception']:.2e}  "
           + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
@@ -1687,4 +1733,7 @@ def command(args, command_line):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)     # not the interpreter's exit, which would tear down a thread left in a stalled start under it

@@ -21,7 +21,6 @@ import sys
 import threading
 import time
 import types
-import warnings
 
 import numpy as np
 import pytest
@@ -34,7 +33,27 @@ import msc_a3c as msc
 
 BUILT_IN_TASKS = dict(msc.TASKS)
 
-pytestmark = pytest.mark.timeout(150)    # pytest-timeout: a deadlock fails its test instead of hanging the suite
+# pytest-timeout's thread method: a test past its deadline is failed and its worker process ended, even where it waits
+# in C (an engine's start, a join) where the signal method could not reach it; the suite goes on without it.
+TEST_SECONDS = 150
+pytestmark = pytest.mark.timeout(TEST_SECONDS, method="thread")
+DEADLINE = [math.inf]                    # the running test's, less a margin: every inner wait ends before it (left)
+
+
+@pytest.fixture(autouse=True)
+def in_a_folder_of_its_own(tmp_path, monkeypatch):
+    """Each test runs in its own working folder, where ViZDoom's _vizdoom/ lands, with its deadline set and no stop
+    heard (as main starts each command), nor left for the next test's module fixtures."""
+    monkeypatch.chdir(tmp_path)
+    DEADLINE[0] = time.time() + TEST_SECONDS - 10
+    msc.SIGNALS.first, msc.SIGNALS.at, msc.SIGNALS.written = None, 0.0, False
+    yield
+    msc.SIGNALS.first, msc.SIGNALS.at, msc.SIGNALS.written = None, 0.0, False
+
+
+def left(seconds):
+    """A wait of `seconds`, cut to end before the test's deadline: a test's inner timeouts never add up past it."""
+    return max(1.0, min(seconds, DEADLINE[0] - time.time()))
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "scenarios"))
@@ -95,9 +114,9 @@ def tiny_config(tmp_path, *extra, name="run"):
     return config
 
 
-def cli(*args, timeout=120, cwd=HERE):
+def cli(*args, timeout=120, cwd=None):
     return subprocess.run([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd)
+                          text=True, timeout=left(timeout), cwd=cwd)
 
 
 # ---------------------------------------------------------------------------
@@ -665,7 +684,7 @@ def test_batch_scheduling_covers_the_worker_and_what_it_starts_not_the_main_thre
         child = subprocess.Popen(["sleep", "5"])              # as a game's engine is started
         seen["thread"], seen["child"] = os.sched_getscheduler(0), os.sched_getscheduler(child.pid)
         child.kill()
-        child.wait()
+        child.wait(10)
 
     t = threading.Thread(target=worker)
     t.start()
@@ -787,6 +806,12 @@ BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and 
     "record without eval": (lambda d, r, m: ["--record", "x.webp"], "one checkpoint"),
     "record of two": (lambda d, r, m: ["--eval", "a.pt", "b.pt", "--record", "x.webp"], "one checkpoint"),
     "record not webp": (lambda d, r, m: ["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
+    "record in no folder": (lambda d, r, m: ["--eval", "a.pt", "--record", "/proc/nope/x.webp"],
+                            "its folder is not a folder this process can write in"),
+    "empty run folder": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", ""],
+                         "--run-dir takes a path, not ''"),
+    "more threads than the machine starts": (lambda d, r, m: ["--threads", "100000", "--steps", "10"],
+                                             "--threads 100000: this machine can start at most"),
     "run folder in /proc": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"],
                             "run folder /proc/x cannot be made"),
     "run folder is a file": (lambda d, r, m: (d / "afile").write_text("mine") and ["--target", "s", "--subtasks",
@@ -978,6 +1003,33 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
     assert len(s_threads) == 2 and s_threads[-1] == msc.MAX_GAME_STARTS and s_threads[0] >= 1, starts
     assert all(n == 1 for name, n in starts.items() if name.endswith("-c"))
     assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
+
+
+@pytest.mark.parametrize("case", ["once", "every time"])
+def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_starts(tmp_path, monkeypatch, case):
+    monkeypatch.setattr(msc, "STALL_SECONDS", 1.0)
+    config = tiny_config(tmp_path, "--steps", "300")
+    never, made, lock = threading.Event(), [], threading.Lock()
+
+    def engine(task, seed):                          # an s start whose engine never answers: once, or every time
+        with lock:
+            made.append(task)
+            stalls = task == "s" and (case == "every time" or made.count("s") == 1)
+        if stalls:
+            never.wait(left(60))
+        return CueEnv(task, seed)
+    try:
+        if case == "once":
+            counters, run = msc.train(config, make_env=engine)
+            assert run.restarts == {"s": 1} and made.count("s") == 3 and min(counters.values()) > 300, counters
+        else:
+            started = time.time()
+            with pytest.raises(msc.Exit, match="the s game failed to start 5 times in a row"):
+                msc.train(config, make_env=engine)
+            assert time.time() - started < 5 * (1 + 1) + 5 and made.count("s") >= 5
+        assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
+    finally:
+        never.set()
 
 
 @pytest.mark.parametrize("case", ["never wakes", "wakes when killed", "run stopping"])
@@ -1531,7 +1583,8 @@ def test_benchmark_prints_a_parseable_line(capsys):
 # ---------------------------------------------------------------------------
 def engine_pids(pid):
     """The vizdoom engine processes whose parent is pid."""
-    out = subprocess.run(["ps", "-o", "pid=,comm=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    out = subprocess.run(["ps", "-o", "pid=,comm=", "--ppid", str(pid)], capture_output=True, text=True,
+                         timeout=10).stdout
     return [int(line.split()[0]) for line in out.splitlines() if "vizdoom" in line]
 
 
@@ -1551,7 +1604,7 @@ def surviving(pids, wait=3.0):
 
 def wait_for(condition, seconds=60, what="it"):
     """Poll `condition` until it holds; fail the test, naming `what`, if it does not within `seconds`."""
-    deadline = time.time() + seconds
+    deadline = time.time() + left(seconds)
     while not condition():
         assert time.time() < deadline, f"waited {seconds} s for {what}"
         time.sleep(0.1)
@@ -1575,24 +1628,35 @@ def no_process_left():
         proc = STARTED.pop()
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        proc.wait(left(10))
+
+
+def launch(args, patch=""):
+    """msc_a3c.py's command line with `args`, in its own process group (as in a terminal); patch: statements run on
+    msc_a3c before main (its settings, say)."""
+    argv = [os.path.join(HERE, "msc_a3c.py"), *args]
+    if patch:
+        argv = ["-c", f"import os, signal, sys; sys.path.insert(0, {HERE!r}); import msc_a3c; {patch}; "
+                "sys.argv = sys.argv[1:]; status = msc_a3c.main(); sys.stdout.flush(); sys.stderr.flush(); "
+                "os._exit(status)", *argv]                                  # as msc_a3c.py's own __main__
+    proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    STARTED.append(proc)
+    return proc
 
 
 def start_training(run_dir, threads="2", steps="1000000", patch="", tasks=("s", "c"), extra=(), wait=True):
-    """The command line training s with c in its own process group (as in a terminal), returned once its engines
-    are up and its first episode is logged (wait); patch: statements run on msc_a3c before main (its settings,
-    say)."""
-    argv = [os.path.join(HERE, "msc_a3c.py"), "--target", tasks[0], "--subtasks", tasks[1], "--threads", threads,
-            "--steps", steps, "--run-dir", str(run_dir), *extra]
-    if patch:
-        argv = ["-c", f"import os, signal, sys; sys.path.insert(0, {HERE!r}); import msc_a3c; {patch}; "
-                "sys.argv = sys.argv[1:]; sys.exit(msc_a3c.main())", *argv]
-    proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=HERE, start_new_session=True)
-    STARTED.append(proc)
+    """The command line training s with c (launch), returned once its engines are up and its first episode is logged
+    (wait)."""
+    proc = launch(["--target", tasks[0], "--subtasks", tasks[1], "--threads", threads, "--steps", steps,
+                   "--run-dir", str(run_dir), *extra], patch)
+
+    def up():
+        if proc.poll() is not None:                 # died at start: say why, not "waited 60 s"
+            pytest.fail(f"the trainer ended at start with {proc.returncode}: {proc.stderr.read()}")
+        return len(engine_pids(proc.pid)) == int(threads) and episodes_logged(run_dir) > 0
     if wait:
-        wait_for(lambda: len(engine_pids(proc.pid)) == int(threads) and episodes_logged(run_dir) > 0,
-                 what="the trainer's engines and first episode")
+        wait_for(up, what="the trainer's engines and first episode")
     return proc
 
 
@@ -1611,7 +1675,7 @@ def read_until(stream, words, seconds, times=1):
                 return
 
     threading.Thread(target=read, daemon=True).start()
-    return found.wait(seconds), lines
+    return found.wait(left(seconds)), lines
 
 
 def lines_until(stream, words, seconds=60):
@@ -1637,7 +1701,7 @@ def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
         os.killpg(proc.pid, sig)
     else:
         proc.send_signal(sig)
-    out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=left(30))
     assert time.time() - sent < 10
     assert proc.returncode == 128 + sig
     assert f"checkpoint: {run_dir / 'checkpoint.pt'}" in out
@@ -1650,10 +1714,12 @@ def test_signal_stops_cleanly_with_a_checkpoint(tmp_path, sig, group):
 @pytest.mark.parametrize("when", ["while stopping", "after the checkpoint"])
 def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     run_dir = tmp_path / "twice"
-    # while stopping: the last checkpoint takes 5 s to write, so that the second Ctrl-C lands before it is
-    patch = "" if when == "after the checkpoint" else (
-        "import time; save = msc_a3c.save_checkpoint; "
-        "msc_a3c.save_checkpoint = lambda run: (time.sleep(5), save(run))[1]")
+    # while stopping: the last checkpoint takes 5 s to write, so that the second Ctrl-C lands before it is; after
+    # the checkpoint: the trainer lingers 30 s after it, so that only the second Ctrl-C can end it within 2 s
+    patch = ("import time; train = msc_a3c.train; "
+             "msc_a3c.train = lambda *a, **k: (train(*a, **k), time.sleep(30))[0]") if when == "after the checkpoint" \
+        else ("import time; save = msc_a3c.save_checkpoint; "
+              "msc_a3c.save_checkpoint = lambda run: (time.sleep(5), save(run))[1]")
     proc = start_training(run_dir, threads="3", patch=patch)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
@@ -1664,7 +1730,7 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
         lines_until(proc.stdout, "checkpoint:")
     sent = time.time()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    _, err = proc.communicate(timeout=left(30))
     assert time.time() - sent < 2, time.time() - sent            # at once
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert proc.returncode == 130, err
@@ -1684,16 +1750,30 @@ def test_eval_and_benchmark_stop_on_a_signal_without_a_traceback(tmp_path, comma
     else:
         args = ["--benchmark", "60", "--target", "s", "--subtasks", "c", "--threads", "2"]
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "msc_a3c.py"), *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=HERE, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     STARTED.append(proc)
     wait_for(lambda: engine_pids(proc.pid), what="an engine")
     engines = engine_pids(proc.pid)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=30)
+    _, err = proc.communicate(timeout=left(30))
     assert proc.returncode == 128 + sig, err
     assert "Traceback" not in err, err
     assert not table.exists()                                    # no half table
     assert not surviving(engines), "an engine outlived the command"
+
+
+@pytest.mark.parametrize("moment, sig", [
+    ("while parsing", signal.SIGTERM), ("while the networks compile", signal.SIGINT),
+    ("while torch compiles", signal.SIGTERM), ("while torch compiles", signal.SIGINT),
+    ("while games start", signal.SIGINT)])
+def test_a_stop_at_any_moment_of_an_evaluation_ends_it_within_10_s_with_no_table(tmp_path, moment, sig):
+    table, recording = tmp_path / "table.csv", tmp_path / "x.webp"
+    proc = launch(["--eval", os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt"),
+                   "--episodes", "3", "--out", str(table), "--record", str(recording)], signal_at(sig, START_UP[moment]))
+    _, err = proc.communicate(timeout=left(60))
+    assert proc.returncode == 128 + sig and ended_within(err, 10), err
+    assert "Traceback" not in err, err
+    assert not table.exists() and not recording.exists() and not os.path.exists(msc.episodes_path(str(table)))
 
 
 @pytest.mark.parametrize("fault", ["killed", "stops answering"])
@@ -1715,11 +1795,77 @@ def test_an_engine_that_dies_or_stops_answering_is_replaced_and_the_run_goes_on(
             return any(r["thread"] == thread for r in list(csv.DictReader(open(run_dir / "episodes.csv")))[logged:])
         wait_for(replaced_thread_plays, what=f"an episode of thread {thread} after the restart")
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=left(30))
     finally:
         proc.kill()
     assert proc.returncode == 130, err
     assert "restarts=1" in out.splitlines()[-2] and not surviving([victim], wait=0)
+
+
+def first_engine(proc):
+    """The pid of `proc`'s first engine, found within a millisecond of its start: before its first answer."""
+    deadline = time.time() + left(30)
+    while not (pids := msc.engines_of(proc.pid)):
+        assert proc.poll() is None and time.time() < deadline, "no engine started"
+        time.sleep(0.0005)
+    return min(pids)
+
+
+@pytest.mark.parametrize("end", ["at its thresholds", "on SIGTERM while the start is stuck"])
+def test_an_engine_that_never_answers_its_start_is_left_and_its_thread_replaced(tmp_path, end):
+    """ViZDoom waits on a new engine's first answer with no deadline: watch_engines gives up on it after
+    STALL_SECONDS, leaves its engine alone (Starting: killing it would crash the trainer) and starts the thread
+    again; the cleaner kills the engine once the trainer has gone."""
+    run_dir = tmp_path / "stuck"
+    proc = start_training(run_dir, steps="3000" if end == "at its thresholds" else "1000000",
+                          patch="msc_a3c.STALL_SECONDS = 3", tasks=("s", "none"), wait=False)
+    victim = first_engine(proc)
+    os.kill(victim, signal.SIGSTOP)
+    stopped = time.time()
+    if end == "at its thresholds":
+        seen = "".join(lines_until(proc.stderr, "its start for 3 s; leaving it and starting the thread again", 13))
+        assert time.time() - stopped < 3 + 10 and re.search(r"thread \d \(s\)", seen), seen
+        out, err = proc.communicate(timeout=left(60))
+        assert proc.returncode == 0, err
+    else:
+        time.sleep(1)
+        sent = time.time()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=left(30))
+        assert proc.returncode == 143 and time.time() - sent < 10, err
+        assert "its start for 5 s; leaving it" in err, err                  # STOP_STALL_SECONDS, not STALL_SECONDS
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert f"checkpoint: {run_dir / 'checkpoint.pt'}" in out and (state["counters"]["s"] >= 3000) == (
+        end == "at its thresholds"), out
+    assert "Traceback" not in err and not surviving([victim], wait=5), "the stuck engine outlived the trainer"
+
+
+def test_vizdoom_crashes_if_an_engine_dies_in_its_start_so_the_trainer_never_kills_one_there(tmp_path):
+    """ViZDoom 1.3.2's init, on its engine's exit, calls close(), which reads a game state not yet made: SIGSEGV.
+    Why Starting.kill does nothing and worker threads block SIGINT and SIGTERM (their engines inherit the mask)."""
+    script = ("import os, threading, time, vizdoom; game = vizdoom.DoomGame(); "
+              "game.load_config(os.path.join(vizdoom.scenarios_path, 'basic.cfg')); game.set_window_visible(False); "
+              "threading.Thread(target=game.init, daemon=True).start(); time.sleep(30)")
+    proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True, start_new_session=True)
+    STARTED.append(proc)
+    victim = first_engine(proc)
+    os.kill(victim, signal.SIGKILL)
+    proc.communicate(timeout=left(30))
+    assert proc.returncode == -signal.SIGSEGV
+
+
+def test_a_terminal_ctrl_c_while_engines_start_stops_the_run_without_a_crash(tmp_path):
+    """A Ctrl-C goes to the whole process group, engines too: one in its start-up must not die of it (the crash
+    above); the trainer stops them itself."""
+    run_dir = tmp_path / "ctrl-c"
+    proc = start_training(run_dir, tasks=("s", "none"), wait=False)
+    engines = [first_engine(proc)]
+    os.killpg(proc.pid, signal.SIGINT)
+    sent = time.time()
+    out, err = proc.communicate(timeout=left(30))
+    assert proc.returncode == 130 and time.time() - sent < 10, err
+    assert "Traceback" not in err and f"checkpoint: {run_dir / 'checkpoint.pt'}" in out, (out, err)
+    assert not surviving(engines), "an engine outlived the trainer"
 
 
 def test_a_second_trainer_of_a_run_is_refused_while_eval_and_plot_still_read_it(tmp_path, monkeypatch, capsys):
@@ -1737,7 +1883,7 @@ def test_a_second_trainer_of_a_run_is_refused_while_eval_and_plot_still_read_it(
         assert (tmp_path / "t.csv").exists() and (tmp_path / "curves.png").exists()
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=30)
+        proc.communicate(timeout=left(30))
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
     assert [int(r["T"]) for r in rows] == sorted(int(r["T"]) for r in rows)   # one writer
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["config"]["resumes"] == 0
@@ -1768,7 +1914,7 @@ def test_a_trainer_killed_after_its_checkpoint_resumes_with_no_row_of_the_future
     wait_for(lambda: sum(int(r["T"]) > T for r in csv.DictReader(open(run_dir / "episodes.csv"))) >= 3,
              what="three episodes past the checkpoint")
     proc.send_signal(signal.SIGKILL)                        # an out-of-memory kill, a power cut
-    proc.wait(30)
+    proc.wait(left(30))
     killed = list(csv.DictReader(open(run_dir / "episodes.csv")))
     counters = torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]
     kept = [r for r in killed if int(r["T"]) <= counters["T"]]
@@ -1785,35 +1931,59 @@ def test_a_trainer_killed_after_its_checkpoint_resumes_with_no_row_of_the_future
         assert board_episodes(run_dir, task) == csv_episodes(rows, task), task
 
 
+def signal_at(sig, where, wrapper="lambda *a, **k: ({kill}, f(*a, **k))[1]"):
+    """A patch (start_training's) that sends `sig` to the trainer itself as `where` (module.name) is called, saying
+    when on stderr: 'signal sent at TIME'."""
+    kill = f"(print('signal sent at', __import__('time').time(), file=sys.stderr, flush=True), os.kill(os.getpid(), " \
+           f"{int(sig)}))"
+    module, _, name = where.rpartition(".")
+    return f"import torch; f = {where}; {module}.{name} = " + wrapper.format(kill=kill)
+
+
+def ended_within(err, seconds):
+    """Whether the process whose stderr is `err` ended (now) within `seconds` of the signal it said it sent."""
+    return time.time() - float(re.search(r"signal sent at ([0-9.]+)", err).group(1)) < seconds
+
+
+START_UP = {   # a moment of a command's start-up -> what is patched to send the signal there
+    "while parsing": "msc_a3c.parse_args", "before the folder exists": "msc_a3c.make_config",
+    "after config.json": "msc_a3c.compiled_path", "while the networks compile": "msc_a3c.local_network",
+    "while torch compiles": "torch.jit.script", "while games start": "msc_a3c.DoomTask.__init__"}
+
+
 @pytest.mark.parametrize("moment, sig", [
-    ("before the folder exists", signal.SIGTERM), ("after config.json", signal.SIGTERM),
-    ("after config.json", signal.SIGKILL), ("while the networks compile", signal.SIGTERM),
-    ("while the networks compile", signal.SIGKILL), ("before the first checkpoint", signal.SIGKILL)])
+    ("while parsing", signal.SIGINT), ("before the folder exists", signal.SIGTERM),
+    ("after config.json", signal.SIGTERM), ("after config.json", signal.SIGKILL),
+    ("while the networks compile", signal.SIGTERM), ("while the networks compile", signal.SIGKILL),
+    ("while torch compiles", signal.SIGINT), ("while torch compiles", signal.SIGTERM),
+    ("while games start", signal.SIGINT), ("before the first checkpoint", signal.SIGKILL)])
 def test_a_stop_at_any_moment_of_start_up_leaves_no_folder_or_one_that_resumes(tmp_path, moment, sig):
+    """Ends within 10 s with 128 + n (or dies of SIGKILL), its TorchScript path kept: a signal is not an exception
+    that an `except` in the code it lands in (torch's compiler, say) could eat."""
     run_dir = tmp_path / "early"
-    kill = f"os.kill(os.getpid(), {int(sig)})"
-    patch = {"before the folder exists": f"f = msc_a3c.make_config; msc_a3c.make_config = lambda a: (f(a), {kill})[0]",
-             "after config.json": f"f = msc_a3c.compiled_path; msc_a3c.compiled_path = lambda: ({kill}, f())[1]",
-             "while the networks compile": f"f = msc_a3c.local_network; msc_a3c.local_network = "
-                                           f"lambda t: ({kill}, f(t))[1]",
-             "before the first checkpoint": ""}[moment]
+    patch = "" if moment == "before the first checkpoint" else signal_at(sig, START_UP[moment])
     proc = start_training(run_dir, threads="1", tasks=("s", "none"), patch=patch, extra=["--tensorboard"],
                           wait=moment == "before the first checkpoint")
     if moment == "before the first checkpoint":
         assert not (run_dir / "checkpoint.pt").exists()
         proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode in (-sig, 128 + sig), err
-    assert "Traceback" not in err, err
-    if moment == "before the folder exists":
+    out, err = proc.communicate(timeout=left(60))
+    assert proc.returncode == (-sig if sig == signal.SIGKILL else 128 + sig), err
+    assert "Traceback" not in err and "eager" not in out, (out, err)
+    if patch and sig != signal.SIGKILL:
+        assert ended_within(err, 10), err
+    if moment in ("while parsing", "before the folder exists"):
         assert not run_dir.exists()
         return
+    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=True) if (run_dir / "checkpoint.pt").exists() else None
     again = cli("--target", "s", "--subtasks", "none", "--threads", "1", "--run-dir", str(run_dir), timeout=60)
     assert again.returncode == 2 and "--resume it" in again.stderr, again.stderr       # the advice it gives
-    result = cli("--resume", str(run_dir), "--steps", "40", timeout=120)              # works
+    steps = 40 + (stopped["counters"]["T"] if stopped else 0)
+    result = cli("--resume", str(run_dir), "--steps", str(steps), timeout=120)         # works
     assert result.returncode == 0, result.stderr
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["counters"]["T"] > 40 and state["config"]["resumes"] == 0            # from T = 0, as never stopped
+    # from the checkpoint of a stopped start, or from T = 0 as if never stopped
+    assert state["counters"]["T"] > steps and state["config"]["resumes"] == (stopped is not None)
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
     assert all(int(r["T"]) <= state["counters"]["T"] for r in rows) and board_episodes(run_dir, "s") == \
         csv_episodes(rows, "s")
@@ -1853,22 +2023,6 @@ def shared_memory_of(engines):
     return files
 
 
-START_SECONDS = 40                      # a command's games start in 2-4 s here, loaded or not
-
-
-def stalled_start(proc, games):
-    """None once `proc` says "game started" `games` times; after START_SECONDS without, what it printed, its
-    threads' stacks (faulthandler on SIGUSR2) and its children (ps), to say where it stalled."""
-    started, lines = read_until(proc.stderr, "game started", START_SECONDS, times=games)
-    if started:
-        return None
-    proc.send_signal(signal.SIGUSR2)
-    time.sleep(2)
-    children = subprocess.run(["ps", "-o", "pid,stat,wchan:32,etime,args", "--ppid", str(proc.pid)],
-                              capture_output=True, text=True).stdout
-    return "".join(lines) + children
-
-
 HARD_DEATH = {"SIGKILL": lambda proc: proc.send_signal(signal.SIGKILL),
               "segfault": lambda proc: proc.send_signal(signal.SIGSEGV),   # Python's default: die at once
               "os._exit": lambda proc: proc.send_signal(signal.SIGUSR1)}      # the trainer calls os._exit
@@ -1882,32 +2036,24 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
             "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
                      "--episodes", "1000", "--threads", "2", "--out", str(tmp_path / "table.csv")],
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
-    # The command line, which says on stderr when each game has started (and told the cleaner of its engine);
-    # SIGUSR1: a crash of the trainer's own making.
-    # SIGUSR2: every thread's stack on stderr (faulthandler), should a start-up stall.
-    argv = [sys.executable, "-c", "import faulthandler, os, signal, sys; sys.path.insert(0, sys.argv[1]); "
-            "import msc_a3c; faulthandler.register(signal.SIGUSR2, all_threads=True); "
-            "signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); init = msc_a3c.DoomTask.__init__; "
+    # The command line, which says on stderr when each game has started; SIGUSR1: a crash of the trainer's own making.
+    argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); "
+            "import msc_a3c; signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); init = msc_a3c.DoomTask.__init__; "
             "msc_a3c.DoomTask.__init__ = lambda *a: (init(*a), print('game started', file=sys.stderr, flush=True))[0]; "
             "sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
     bystander = battle_game()                 # another program's engine: it must be left alone
     bystanders = engine_pids(os.getpid())
     proc = None
     try:
-        for attempt in (1, 2):                # a start-up that stalls (once in many CI runs) is not this test's subject
-            proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-            stalled = stalled_start(proc, games=2)
-            if not stalled:
-                break
-            proc.kill()
-            proc.wait()
-            assert attempt == 1, f"the command's games did not start, twice: {stalled}"
-            warnings.warn(f"the command's games did not start in {START_SECONDS} s; started it again: {stalled}")
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        # a start-up that stalls (seen once in many CI runs) is left by the trainer and started again (STALL_SECONDS)
+        started, lines = read_until(proc.stderr, "game started", msc.STALL_SECONDS + 10, times=2)
+        assert started, "".join(lines)
         engines = engine_pids(proc.pid)
         files = shared_memory_of(engines)
-        assert len(engines) == 2 and all(os.path.exists(f) for f in files), (engines, files)
+        assert len(engines) >= 2 and all(os.path.exists(f) for f in files), (engines, files)   # 3: one left stalled
         HARD_DEATH[death](proc)
-        proc.wait(30)
+        proc.wait(left(30))
         died = time.time()
         assert proc.returncode == {"SIGKILL": -9, "segfault": -11, "os._exit": 3}[death]
         assert not surviving(engines, wait=10.0), "an engine outlived its trainer"
@@ -1919,7 +2065,7 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
     finally:
         if proc is not None and proc.poll() is None:   # a failed check: leave no trainer behind
             proc.kill()
-            proc.wait()
+            proc.wait(left(30))
         bystander.close()
 
 
@@ -2167,20 +2313,33 @@ def test_report_table1_of_a_target_without_items(tmp_path, capsys):
 # ---------------------------------------------------------------------------
 # experiments.sh: the grid as rows that any runner (SLURM, xargs) can run
 # ---------------------------------------------------------------------------
-def experiments(*args, env=None, timeout=140):
-    """bash experiments.sh ARGS with this Python first on PATH (the script calls `python`)."""
+@pytest.fixture
+def project(tmp_path):
+    """A copy of experiments.sh and msc_a3c.py, scenarios/ and results/ linked: the script runs its trainers in its
+    own folder (cd), so that their engines' _vizdoom/ lands there, not in the project's."""
+    copy = tmp_path / "project"
+    copy.mkdir()
+    for name in ("experiments.sh", "msc_a3c.py"):
+        shutil.copy(os.path.join(HERE, name), copy / name)
+    for name in ("scenarios", "results"):
+        os.symlink(os.path.join(HERE, name), copy / name)
+    return copy
+
+
+def experiments(project, *args, env=None, timeout=140):
+    """bash experiments.sh ARGS (the project's copy) with this Python first on PATH (the script calls `python`)."""
     env = dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"], **(env or {}))
-    return subprocess.run(["bash", os.path.join(HERE, "experiments.sh"), *args], capture_output=True, text=True,
-                          env=env, timeout=timeout)
+    return subprocess.run(["bash", str(project / "experiments.sh"), *args], capture_output=True, text=True,
+                          env=env, timeout=left(timeout))
 
 
-def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_any_work(tmp_path):
+def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_any_work(tmp_path, project):
     settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:2000:1,2 c:none:300", "SEEDS": "1 2 3"}
-    result = experiments("--list", env=settings)
+    result = experiments(project, "--list", env=settings)
     lines = result.stdout.splitlines()
     assert result.returncode == 0 and len(lines) == 5, result.stdout + result.stderr   # 2 + 3 seeds
     for k, line in enumerate(lines):
-        assert line.startswith(f"cd {HERE} && OUT=") and line.endswith(f"bash experiments.sh --row {k}"), line
+        assert line.startswith(f"cd {project} && OUT=") and line.endswith(f"bash experiments.sh --row {k}"), line
         assert "GRID=s:none:2000:1\\,2\\ c:none:300" in line and "THREADS=''" in line
     for args, grid, words in [(["--row", "5"], settings["GRID"], "out of range: the grid has 5 rows (0 to 4)"),
                               (["--row", "x"], settings["GRID"], "takes a row number"),
@@ -2189,21 +2348,21 @@ def test_experiments_list_prints_a_command_a_row_and_bad_input_exits_2_before_an
                               (["--row", "0"], "s:none:ten", "GRID row 's:none:ten' is not"),
                               (["--list"], "s:none:100:1,x", "is not"),
                               (["--rows"], settings["GRID"], "unknown argument")]:
-        result = experiments(*args, env=dict(settings, GRID=grid))
+        result = experiments(project, *args, env=dict(settings, GRID=grid))
         assert result.returncode == 2 and len(result.stderr.splitlines()) == 1 and words in result.stderr, \
             (args, grid, result.stderr)
         assert not (tmp_path / "rows").exists()
     for jobs in ("0", "2x"):                              # rows at once: a positive integer
-        result = experiments(env=dict(settings, JOBS=jobs))
+        result = experiments(project, env=dict(settings, JOBS=jobs))
         assert result.returncode == 2 and result.stderr == f"experiments.sh: JOBS must be a positive integer, not '{jobs}'\n"
         assert not (tmp_path / "rows").exists()
 
 
-def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(tmp_path):
+def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(tmp_path, project):
     import fcntl
     settings = {"OUT": str(tmp_path / "rows"), "GRID": "s:none:300:1", "THREADS": "2", "EVALUATE": "s", "EPISODES": "2"}
-    command = experiments("--list", env=settings).stdout.splitlines()[0]
-    run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=140,   # noqa: E731
+    command = experiments(project, "--list", env=settings).stdout.splitlines()[0]
+    run = lambda: subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=left(140),  # noqa: E731
                                  env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep
                                           + os.environ["PATH"]))
     row = tmp_path / "rows" / "s+none-seed1"
@@ -2234,7 +2393,7 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
                                              "--threads", "2", "--run-dir", str(stopped)]))
     stopped.mkdir(parents=True)
     (stopped / "config.json").write_text(json.dumps(config, indent=2))
-    resumed = experiments("--row", "0", env=dict(settings, OUT=str(tmp_path / "stopped")))
+    resumed = experiments(project, "--row", "0", env=dict(settings, OUT=str(tmp_path / "stopped")))
     assert resumed.returncode == 0 and f"--resume {stopped} --steps 300" in resumed.stdout, resumed.stdout
     assert (stopped / "row.txt").is_file() and json.loads((stopped / "config.json").read_text())["resumes"] == 0
 
@@ -2243,7 +2402,7 @@ def test_a_row_runs_from_its_listed_command_once_and_a_second_runner_is_refused(
                     or os.geteuid() != 0, reason="needs SLURM (slurmctld, slurmd, munge) and root")
 def test_slurm_runs_a_two_row_array_to_finished_rows(tmp_path):
     result = subprocess.run(["bash", os.path.join(HERE, "results", "paper", "slurm_selftest.sh"), str(tmp_path / "slurm")],
-                            capture_output=True, text=True, timeout=140,
+                            capture_output=True, text=True, timeout=left(140),
                             env=dict(os.environ, PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]))
     assert result.returncode == 0 and "finished rows: 2 of 2" in result.stdout, result.stdout + result.stderr
     assert "slurm_selftest.sh: passed" in result.stdout
@@ -2252,7 +2411,7 @@ def test_slurm_runs_a_two_row_array_to_finished_rows(tmp_path):
 def test_tensorboard_curves_are_the_episodes_and_status_lines_and_a_resume_goes_on_without_repeats(tmp_path,
                                                                                                  monkeypatch):
     EventAccumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator").EventAccumulator
-    monkeypatch.setattr(msc, "STATUS_SECONDS", 0.5)
+    monkeypatch.setattr(msc, "STATUS_SECONDS", msc.TICK_SECONDS)   # a line each tick: several in each part's second
     monkeypatch.setattr(msc, "training_games", lambda config: CueEnv)
     run_dir = tmp_path / "board"
     assert msc.main(["--target", "c", "--subtasks", "s", "--threads", "2", "--steps", "300", "--tensorboard",
