@@ -332,9 +332,8 @@ import vizdoom
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIOS = os.path.join(HERE, "scenarios")
 MEDKIT_BONUS = 100             # c and cn: raw reward per medkit picked (x0.01 = +1; DoomTask.step)
-STATUS_SECONDS = 10
+STATUS_SECONDS, CHECKPOINT_SECONDS = 10, 300   # how often the status line is printed, and the checkpoint written
 ETA_WINDOW = 60                # seconds of recent speed behind the status line's time left
-CHECKPOINT_SECONDS = 300
 REWARD_WINDOW = 20             # episodes in the status line's mean reward
 MAX_GAME_STARTS = 5            # failed or stalled starts in a row of a thread before the run gives up
 STALL_SECONDS = 30             # an engine call unanswered this long: its engine is gone (watch_engines)
@@ -349,19 +348,17 @@ ROLLOUT_SLOTS_OVER_CORES = 2   # rollouts run at once: cores + 2 (see RolloutSlo
 RECORD_MAX_STEPS = 600         # --record keeps at most this many agent steps (69 s of play; Battle: 3 MB)
 RECORD_CAPTION = 24            # pixel rows below the screen for the two caption lines
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
-PLOT_SMOOTH = 20               # episodes in the plots' moving average
-PLOT_POINTS = 200              # values of T_i at which the seeds of a curve are averaged
+PLOT_SMOOTH, PLOT_POINTS = 20, 200   # episodes in the plots' moving average; T_i at which a curve's seeds are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
 ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
 CLEANER_SECONDS = 0.1          # how often the cleaner looks for the trainer's new engines
-ENGINE_MB = 50                 # the least an engine takes (resident memory; Shoot's at start): --threads' bound
+ENGINE_EPISODES = 10_000       # episodes an engine plays before a new one takes its place (DoomTask.reset)
+ENGINE_MB = 50                 # an engine's least resident memory once playing (Shoot 17 MB new, 35-48 in a run)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
-# What a dying or dead engine raises; the worker restarts its game on any of these.
-ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorException,
-                 vizdoom.ViZDoomIsNotRunningException, vizdoom.MessageQueueException,
-                 vizdoom.SharedMemoryException)
+ENGINE_ERRORS = (vizdoom.ViZDoomUnexpectedExitException, vizdoom.ViZDoomErrorException,   # a dying engine's: restart
+                 vizdoom.ViZDoomIsNotRunningException, vizdoom.MessageQueueException, vizdoom.SharedMemoryException)
 
 
 class Exit(Exception):
@@ -384,18 +381,15 @@ def compiled(fn):
 
 # --- Tasks and games -------------------------------------------------------
 # A task is a ViZDoom config: its map (doom_scenario_path), buttons (the head's actions), timeout and rewards. TASKS
-# adds what a cfg cannot say: a title, the maps of random starts, the reward scale, the measures logged and drawn
-# (curve: c and cn by survival, their reward holding the medkit bonus), and what counts as a pickup: a step's rise of a
-# game variable (c and cn: health, a medkit). --task NAME=PATH.cfg[:SCALE][:pickups=REWARD] adds more (define_task).
-BUILT_IN = {
-    "battle": dict(title="Battle", cfg="battle.cfg", maps=tuple(f"MAP{i:02d}" for i in range(1, 9)),
-                   reward_scale=1.0, measures=("health", "kills", "items"), curve="reward"),
-    "c": dict(title="Collect Medkits", cfg="c.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-              measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
-    "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
-               measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
-    "s": dict(title="Shoot", cfg="s.cfg", reward_scale=0.01, measures=("kills",), curve="reward"),
-}
+# adds a title, random starts' maps, the reward scale, the measures logged and drawn (curve: c and cn by survival, the
+# medkit bonus in their reward) and pickups, a step's rise of a game variable (c, cn: health); define_task adds more.
+BUILT_IN = {"battle": dict(title="Battle", cfg="battle.cfg", maps=tuple(f"MAP{i:02d}" for i in range(1, 9)),
+                           reward_scale=1.0, measures=("health", "kills", "items"), curve="reward"),
+            "c": dict(title="Collect Medkits", cfg="c.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+                      measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
+            "cn": dict(title="Collect Medkits and Navigate", cfg="cn.cfg", reward_scale=0.01, medkit_bonus=MEDKIT_BONUS,
+                       measures=("health", "medkits"), pickups="medkits", pickup_variables=("HEALTH",), curve="length"),
+            "s": dict(title="Shoot", cfg="s.cfg", reward_scale=0.01, measures=("kills",), curve="reward")}
 MEASURE_VARIABLES = {"health": "HEALTH", "kills": "KILLCOUNT", "items": "ITEMCOUNT"}   # pickups: DoomTask counts
 PICKUP_VARIABLES = ("HEALTH", "AMMO2")   # --task ...:pickups=R: a medkit raises health, a clip the bullets
 
@@ -419,8 +413,7 @@ def read_cfg(path):
     if loaded is None:
         raise ValueError(f"{path} not found")
     if not loaded:
-        detail = warning.split('". ', 1)[-1]        # after 'WARNING! Loading config from: "PATH".'
-        raise ValueError(f"ViZDoom cannot load {path}: {detail}")
+        raise ValueError(f"ViZDoom cannot load {path}: " + warning.split('". ', 1)[-1])   # after '...from: "PATH".'
     wad = game.get_doom_scenario_path()  # ViZDoom resolves it from the cfg's folder; a bare name may be a stock map
     if wad and not os.path.isfile(wad):
         stock = os.path.join(vizdoom.scenarios_path, os.path.basename(wad))
@@ -505,29 +498,36 @@ class DoomTask:
     def __init__(self, task, seed, medkit_bonus=0):
         self.spec = TASKS[task]
         self.pickup_reward = medkit_bonus + self.spec.get("pickup_reward", 0)   # raw reward of each pickup
-        self.rng = np.random.default_rng(seed)
-        game = vizdoom.DoomGame()
+        self.rng, self.seed, self.episodes = np.random.default_rng(seed), int(seed), 0
+        self.buttons = np.eye(self.spec["n_actions"], dtype=np.uint8).tolist()
+        self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
+        self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
+                          for m in self.spec["measures"] if m in MEASURE_VARIABLES and m != self.counted}
+        self.rising = [getattr(vizdoom.GameVariable, v) for v in self.spec.get("pickup_variables", ())]
+        self.start(self.seed)
+
+    def start(self, seed):
+        """A new engine for the game: at first, and every ENGINE_EPISODES episodes (reset)."""
+        game = self.game = vizdoom.DoomGame()
         game.load_config(self.spec["cfg"])
         game.set_doom_scenario_path(self.spec["wad"])
         game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
         game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
         game.set_window_visible(False)
         game.set_sound_enabled(False)
-        game.set_seed(int(seed) % (2 ** 31))
+        game.set_seed(seed % (2 ** 31))
         os.makedirs(ENGINE_FOLDER, exist_ok=True)   # engines started at once race to make it, and a loser segfaults
         game.init()
-        self.game = game
         self.engine = next(((pid, started) for pid, (started, instance) in engines_of(os.getpid()).items()
                             if instance == game.get_instance_id()), (None, 0))   # by pid and start time (kill)
-        self.buttons = np.eye(game.get_available_buttons_size(), dtype=np.uint8).tolist()
-        self.counted = self.spec.get("pickups")             # the measure that counts pickups, if any
-        self.variables = {m: getattr(vizdoom.GameVariable, MEASURE_VARIABLES[m])
-                          for m in self.spec["measures"] if m in MEASURE_VARIABLES and m != self.counted}
-        self.rising = [getattr(vizdoom.GameVariable, v) for v in self.spec.get("pickup_variables", ())]
 
     def reset(self, seed=None):
         """Start an episode (on a random map, for random starts) -> its first frame; seed (--eval): decides it alone."""
         self.asked += 1
+        self.episodes += 1
+        if self.episodes % ENGINE_EPISODES == 0:   # an engine grows by 0.28 MB a thousand episodes, for good (measured)
+            self.game.close()
+            self.start(self.seed + 7919 * (self.episodes // ENGINE_EPISODES))   # the restarts' seed rule (worker)
         if seed is not None:
             self.game.set_seed(seed)
             self.rng = np.random.default_rng(seed)
@@ -574,25 +574,21 @@ class DoomTask:
 
 def training_games(config):
     """The run's games: DoomTask paying each task's medkit bonus of config (none for runs made before it)."""
-    bonus = config.get("medkit_bonus", {})
-    return lambda task, seed: DoomTask(task, seed, bonus.get(task, 0))
+    return lambda task, seed: DoomTask(task, seed, config.get("medkit_bonus", {}).get(task, 0))
 
 
 # --- Engine processes: found, watched and never left behind ----------------
 def engines_of(parent):
     """The vizdoom engines among a process's children (every thread's): pid -> (start time, +viz_instance_id)."""
-    engines, threads = {}, []
+    engines = {}
     with contextlib.suppress(OSError):                # Linux only; or the process has gone
-        threads = os.listdir(f"/proc/{parent}/task")
-    for thread in threads:
-        pids = []
-        with contextlib.suppress(OSError), open(f"/proc/{parent}/task/{thread}/children") as f:
-            pids = f.read().split()
-        for pid in pids:
-            with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as f:
-                words = f.read().split(b"\0")
-                if os.path.basename(words[0]) == b"vizdoom":
-                    engines[int(pid)] = (start_time(pid), words[words.index(b"+viz_instance_id") + 1].decode())
+        for thread in os.listdir(f"/proc/{parent}/task"):
+            with contextlib.suppress(OSError), open(f"/proc/{parent}/task/{thread}/children") as children:
+                for pid in children.read().split():
+                    with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as f:
+                        words = f.read().split(b"\0")
+                        if os.path.basename(words[0]) == b"vizdoom":
+                            engines[int(pid)] = (start_time(pid), words[words.index(b"+viz_instance_id") + 1].decode())
     return engines
 
 
@@ -611,59 +607,50 @@ def kill_engine(pid, started):
 
 
 def start_engine_cleaner():
-    """Fork the engine cleaner (Linux) and return the end of its pipe that this process holds until it ends."""
+    """Fork the engine cleaner (Linux) -> our pipe end, held till this process ends, however it ends. It notes our
+    engines every CLEANER_SECONDS; when the pipe closes, it SIGKILLs the live ones and removes their shared memory."""
     read, write, trainer = *os.pipe(), os.getpid()
-    if os.fork() == 0:                     # the cleaner: plain Python only, no torch, no threads
+    if os.fork() > 0:
+        os.close(read)
+        return write
+    try:                                   # the cleaner: plain Python only, no torch, no threads
         os.closerange(3, read)             # nothing but the pipe: not the run folder's lock, say
         os.closerange(read + 1, os.sysconf("SC_OPEN_MAX"))
-        try:
-            engine_cleaner(read, trainer)
-        finally:
-            os._exit(0)
-    os.close(read)
-    return write
-
-
-def engine_cleaner(pipe, trainer):
-    """Note the trainer's engines every CLEANER_SECONDS, from their start-up on; when its pipe closes (however it
-    died), SIGKILL those still live (same pid, start time, name) and remove their shared memory."""
-    # A session of its own, deaf to Ctrl-C and SIGTERM: what stops the trainer's group leaves it to clean up.
-    os.setsid()
-    for s in STOP_SIGNALS:
-        signal.signal(s, signal.SIG_IGN)
-    engines = {}
-    while not select.select([pipe], [], [], CLEANER_SECONDS)[0]:     # readable: closed, the trainer has gone
-        engines.update(engines_of(trainer))
-    for pid, (started, _) in engines.items():
-        kill_engine(pid, started)
-    for _, instance_id in engines.values():   # ViZDoom's shared memory and its two message queues
-        for kind in ("SM", "MQCtr", "MQDoom"):
-            with contextlib.suppress(OSError):
-                os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
+        os.setsid()                        # a session of its own, deaf to Ctrl-C and SIGTERM: what stops the
+        for s in STOP_SIGNALS:             # trainer's group leaves it to clean up
+            signal.signal(s, signal.SIG_IGN)
+        engines = {}
+        while not select.select([read], [], [], CLEANER_SECONDS)[0]:   # readable: closed, the trainer has gone
+            engines.update(engines_of(trainer))
+        for pid, (started, instance_id) in engines.items():
+            kill_engine(pid, started)
+            for kind in ("SM", "MQCtr", "MQDoom"):   # ViZDoom's shared memory and its two message queues
+                with contextlib.suppress(OSError):
+                    os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
+    finally:
+        os._exit(0)
 
 
 # --- Signals: one handler for the whole program ----------------------------
-# A stop is state, never an exception thrown into running code (which an `except` could eat): the first signal
-# and when it came, and whether a stopped run's last checkpoint is written (then there is nothing left to save).
-# Each phase of a command looks at it: stop_point between phases, run_workers every tick; main clears it.
+# A stop is state, never an exception thrown into running code (an `except` could eat it): the first signal, when it
+# came, if the last checkpoint is written; read by stop_point between phases and run_workers each tick; main clears it.
 SIGNALS = types.SimpleNamespace(first=None, at=0.0, written=False)
-STOPPING = {"run": "stopping the workers and writing a checkpoint", "evaluation": "stopping; no table is written"}
 
 
 def on_signal(signum, _frame):
-    """Ctrl-C, SIGTERM, any command: the first is recorded for the phase running; a repeat, or one once the last
-    checkpoint is written, exits at once (the engine cleaner kills the engines)."""
+    """A stop signal: the first is recorded for the phase running; a repeat, or one after the last checkpoint, exits."""
     now = time.time()
     if SIGNALS.written or SIGNALS.first is not None and now - SIGNALS.at >= SAME_SIGNAL_SECONDS:
         os._exit(128 + signum)
     if SIGNALS.first is None:                 # a repeat within SAME_SIGNAL_SECONDS: timeout(1)'s echo of the first
-        SIGNALS.first, SIGNALS.at = signum, now
+        SIGNALS.first, SIGNALS.at = signum, now   # said at once by a raw write: a print could land inside main's own
+        os.write(2, f"\n{signal.Signals(signum).name}: stopping (again to quit at once)\n".encode())
 
 
 def stop_point():
     """Between a command's phases: a signal since it began ends it here, with 128 + n."""
     if SIGNALS.first is not None:
-        raise Exit(f"{signal.Signals(SIGNALS.first).name}: stopped", 128 + SIGNALS.first)
+        raise Exit(None, 128 + SIGNALS.first)
 
 
 # --- The run: the network compiled, shared weights, rollout slots, worker threads ---
@@ -735,8 +722,7 @@ def local_network(tasks):
 
 
 class RolloutSlots:
-    """At most n actor-learners run a rollout at once; the others wait their turn, first come first served.
-    `with slots as k` gives the number of the slot taken, 0 .. n - 1: it names the slot's copy of theta'."""
+    """At most n rollouts at once, the rest wait first come first served; `with slots as k`: k names its theta' copy."""
 
     def __init__(self, n):
         self.free, self.mutex, self.waiting = list(range(n)), threading.RLock(), collections.deque()
@@ -788,9 +774,8 @@ class Run:
     def __init__(self, kind, make_env, config=None, resume_state=None, threads=None, body=actor_learner, seed=None,
                  net=None, episodes=0, record=None):
         resume, tasks = resume_state or {}, config["tasks"] if config else []
-        # run_workers, worker and watch_engines: "run", "evaluation" or "benchmark"; each thread's task and loop,
-        # body(run, thread_id, task, game, generator); its games' maker, seeds and RNG states; what threads hold.
-        # A run's seed is new at each resume (from its checkpoint); a worker adds its thread's number.
+        # run_workers, worker, watch_engines: kind, each thread's task and body(run, thread_id, task, game, generator),
+        # the games' maker, the seed (new at each resume; a worker adds its number), RNG states, what threads hold.
         self.kind, self.threads, self.body, self.make_env = kind, threads or config["thread_tasks"], body, make_env
         self.seed = config["seed"] * 1000 + 1000003 * config["resumes"] if seed is None else seed
         self.rng_states, self.games, self.generators = resume.get("rng_states", {}), {}, {}
@@ -810,12 +795,8 @@ class Run:
         self.thresholds = config["thresholds"] if config else {}
         self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
         n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(self.threads)) if config else 0
-        self.slots, self.local = RolloutSlots(n_slots), []
-        for _ in range(n_slots):                            # compiled one by one: a phase a stop ends (stop_point)
-            stop_point()
-            self.local.append(local_network(tasks))
-        # status_line, finite_gradient, log_episode (train opens its files: episodes.csv, its writer, TensorBoard's),
-        # the wall time across resumes, and the signal that stopped the run before its thresholds (main's status).
+        self.slots, self.local = RolloutSlots(n_slots), [stop_point() or local_network(tasks) for _ in range(n_slots)]
+        # status_line, finite_gradient, log_episode (train's files), the wall time across resumes, the stopping signal.
         self.total_steps, self.recent = sum(self.thresholds.values()), {t: collections.deque(maxlen=REWARD_WINDOW)
                                                                         for t in tasks}
         self.bad_updates, self.bad_in_a_row, self.log = collections.Counter(), collections.Counter(), None
@@ -851,15 +832,13 @@ class Run:
 
 # --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
 class Starting:
-    """A game's start-up as watch_engines sees it, one engine call unanswered until the game is made. Its kill does
-    nothing: an engine that dies in its start-up crashes ViZDoom 1.3.2 (close() reads a state the start has not made;
-    test_msc.py shows it), so a stalled one is left, to the engine cleaner once the trainer has gone."""
+    """A start-up as watch_engines sees it: one call unanswered till the game is made. Its kill does nothing: an engine
+    dying in its start-up crashes ViZDoom 1.3.2 (close() reads unmade state; see test_msc.py): left to the cleaner."""
     asked, answered, kill = 1, 0, staticmethod(lambda: None)
 
 
 def worker(run, thread_id, replaced=False):
-    """A worker thread: its game, watched while it starts, and RNG (new seeds if it replaces one), then run.body. An
-    engine that dies ends it, and the runner starts another in its place (replace); any other error stops the run."""
+    """Its game and RNG (new seeds if replacing), then run.body; an engine error replaces it, others stop the run."""
     task = run.threads[thread_id]
     # Signals go to the main thread; the engines started here inherit the mask, so that a terminal's Ctrl-C to the
     # process group cannot kill one in its start-up (the crash above) or its step: the trainer ends them itself.
@@ -894,9 +873,8 @@ def worker(run, thread_id, replaced=False):
 
 
 def replace(run, thread_id, game, why):
-    """The one restart path: take `game` from its thread, once (its worker and the watchdog may both find it dead),
-    and unless the run stops queue a new worker in its place -> None if taken already, else whether queued. A start
-    that fails (`why`) MAX_GAME_STARTS times in a row stops the run."""
+    """The one restart path: take `game` from its thread once (worker and watchdog may both see it dead); unless the run
+    stops, queue a new worker -> None if taken, else whether queued. MAX_GAME_STARTS failed starts in a row stop it."""
     task = run.threads[thread_id]
     with run.lock:
         if run.games.get(thread_id) is not game:
@@ -904,8 +882,7 @@ def replace(run, thread_id, game, why):
         run.games[thread_id] = None                   # so the old thread leaves if it ever wakes
         run.failed_starts[thread_id] = run.failed_starts[thread_id] + 1 if isinstance(game, Starting) else 0
         if run.failed_starts[thread_id] >= MAX_GAME_STARTS:
-            run.errors.append(f"thread {thread_id}: the {task} game failed to start {MAX_GAME_STARTS} times in a "
-                              f"row: {why}")
+            run.errors.append(f"thread {thread_id}: the {task} game failed to start {MAX_GAME_STARTS} times: {why}")
             run.stop.set()
         if run.stop.is_set():
             return False
@@ -915,13 +892,10 @@ def replace(run, thread_id, game, why):
 
 
 def watch_engines(run, workers, seen):
-    """Replace the worker of any game whose engine has not answered a start, step or reset for STALL_SECONDS (a start:
-    up to MAX_GAME_STARTS times in a row); seen: thread -> (call, ticks)."""
-    # A game whose engine was killed holding its message queue's lock waits for good (ViZDoom 1.3.2 raises nothing;
-    # results/robustness.md), and so does a start whose engine never answers (ViZDoom has no deadline there): its
-    # engine is killed (a start's is left: Starting) and its thread left, a new rollout slot in place of any it holds.
-    stopping = run.stop.is_set()
-    limit = STOP_STALL_SECONDS if stopping else STALL_SECONDS
+    """Replace the workers whose engine has left a call unanswered STALL_SECONDS; seen: thread -> (call, ticks)."""
+    # An engine killed holding its message queue's lock leaves its game waiting for good (ViZDoom 1.3.2 raises nothing;
+    # results/robustness.md), as does a start never answered (no deadline there): the engine killed, the thread left.
+    limit = STOP_STALL_SECONDS if run.stop.is_set() else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
         waiting = game is not None and game.asked > game.answered and thread_id in workers
         call = (game, game.asked) if waiting and workers[thread_id].is_alive() else None
@@ -952,26 +926,18 @@ def run_workers(run, on_tick=None, on_end=None):
         thread.start()
         return thread
 
-    def listen():
-        """A signal recorded since the last look (or before the runner began) stops the threads, once."""
-        if SIGNALS.first is not None and not run.stop.is_set():
-            run.stop.set()
-            print(f"\n{signal.Signals(SIGNALS.first).name}: {STOPPING.get(run.kind, 'stopping')} (again to quit at "
-                  f"once)", file=sys.stderr, flush=True)
-
     with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
         ctypes.CDLL(None).mallopt(-8, MALLOC_ARENAS)     # M_ARENA_MAX: 16 threads' arenas fragment, memory creeps
     SIGNALS.written = False                           # this run's last checkpoint is not
-    listen()
-    workers, seen = {} if run.stop.is_set() else {i: start_worker(i) for i in range(len(run.threads))}, {}
-    try:
-        # until every worker has left (a worker queues its replacement first) or the run stops
+    workers, seen = {} if SIGNALS.first else {i: start_worker(i) for i in range(len(run.threads))}, {}   # stopped?
+    try:  # until every worker has left (a worker queues its replacement first) or the run stops
         while (any(w.is_alive() for w in workers.values()) or run.replace) and not run.stop.is_set():
             while run.replace:
                 thread_id = run.replace.popleft()
                 workers[thread_id] = start_worker(thread_id, replaced=True)
             time.sleep(TICK_SECONDS)
-            listen()
+            if SIGNALS.first:                         # the stop, heard within a tick
+                run.stop.set()
             watch_engines(run, workers, seen)
             if on_tick:
                 on_tick()
@@ -999,8 +965,7 @@ def duration(seconds):
 
 
 def status_line(run, started, history):
-    """Elapsed time, T, fraction done, time left, speed, per task T_i, rate and mean reward (and the speed and rates
-    as curves); history: (time, T) of earlier lines, the speed since the last one, the time left from the oldest."""
+    """The status line and curves; history: (time, T) of past lines: speed since the last, time left from the oldest."""
     now = time.time()
     with run.lock:
         counters = dict(run.counters)
@@ -1072,8 +1037,7 @@ def train(config, make_env=None, resume_state=None):
 
 
 def live_curves(run, start, kept):
-    """--tensorboard: a writer per task (by T_i), one for the run (by T); from the checkpoint's counters on, what an
-    earlier trainer wrote is purged and the kept episodes at those counters written again, as in episodes.csv."""
+    """--tensorboard's writers (tasks by T_i, the run by T), purged from the checkpoint on, kept episodes rewritten."""
     from torch.utils.tensorboard import SummaryWriter     # optional: only --tensorboard needs it
     board = {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
                                  purge_step=start[counter])
@@ -1128,8 +1092,7 @@ def write_whole(path, data):
 
 
 def cut_episodes(run_dir, counters):
-    """episodes.csv cut back to the rows with T at most the checkpoint's, written whole -> the rows kept: a trainer
-    killed after its checkpoint logged episodes of weights no checkpoint holds, which the resume plays again."""
+    """Cut episodes.csv to the rows with T <= the checkpoint's (later ones the resume plays again) -> the rows kept."""
     path, at_T = os.path.join(run_dir, "episodes.csv"), CSV_FIELDS.index("T")
     if not os.path.isfile(path):
         return []
@@ -1170,14 +1133,12 @@ def load_checkpoint(path):
         fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
     try:
         tasks = state["config"]["tasks"]
-        missing = {"perception", *tasks} - set(state["params"])
-        if missing:
+        if missing := {"perception", *tasks} - set(state["params"]):
             raise ValueError(f"it lacks {sorted(missing)}")
     except Exception as error:  # noqa: BLE001 - any other content is the same user error
         fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
     restore_tasks(state["config"])
-    unknown = set(tasks) - set(TASKS)
-    if unknown:
+    if unknown := set(tasks) - set(TASKS):
         fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor defined)")
     return state
 
@@ -1439,8 +1400,7 @@ def benchmark(config, seconds, make_env=None):
     scaling = results["train"] / (results["train1"] * CORES)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak:.0f} MB")
-    print("benchmark: " + " ".join(f"{k}={results[k]:.0f}" for k in ("env", "act", "train1", "train"))
-          + f" steps/s scaling={scaling:.2f}", flush=True)
+    print("benchmark:", *(f"{k}={v:.0f}" for k, v in results.items()), f"steps/s scaling={scaling:.2f}", flush=True)
     return results, scaling
 
 
@@ -1467,19 +1427,16 @@ def parse_args(argv):
     parser.add_argument("--target", help=f"master task: {', '.join(TASKS)} or a --task (default battle)")
     parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
     parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE][:pickups=REWARD]",
-                        help="define a task from a ViZDoom config (its map, buttons, timeout, rewards), its "
-                             "reward times SCALE (default 1); pickups: items are rises of health or bullets, "
-                             "each paying REWARD; repeatable")
-    parser.add_argument("--threads", type=positive_int, help=f"worker threads (default {N_THREADS}); with --eval, "
-                                                             f"games played at once (default {CORES}, the cores)")
+                        help="define a task from a ViZDoom config (map, buttons, timeout, rewards), reward times "
+                             "SCALE (default 1); pickups: items are health or bullet rises, REWARD each; repeatable")
+    parser.add_argument("--threads", type=positive_int, help=f"threads ({N_THREADS}); --eval: games at once ({CORES})")
     parser.add_argument("--steps", type=positive_int, help=f"the master's Threshold (default {DEFAULT_STEPS})")
     parser.add_argument("--seed", type=non_negative_int, help="of weights, games, actions, sampled rates (default 1)")
     parser.add_argument("--run-dir", help="default: runs/<target>+<subtasks>-<time>")
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint")
     parser.add_argument("--lr-perception", type=positive_float, help=f"initial eta^p (default {LR_PERCEPTION:g})")
     parser.add_argument("--lr-heads", type=positive_float, help=f"initial eta_i^d of every head (default {LR_HEADS:g})")
-    parser.add_argument("--lr-sample", action="store_true", help="the paper's rates: draw each one not given from "
-                                                                 f"LogUniform({LR_LOW:g}, {LR_HIGH:g}) with the seed")
+    parser.add_argument("--lr-sample", action="store_true", help=f"unset rates ~ LogUniform({LR_LOW:g}, {LR_HIGH:g})")
     parser.add_argument("--map-rewards", action="store_true", help="c and cn: the map's reward, no medkit bonus")
     parser.add_argument("--eval", nargs="+", metavar="CHECKPOINT", help="play trained agents (Table 1)")
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per agent for --eval")
@@ -1493,12 +1450,11 @@ def parse_args(argv):
         fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
     if args.task and (args.eval or args.plot):
         fail("--task defines a task to train; --eval and --plot take the runs' own definitions")
-    for option in ("run_dir", "resume", "out", "record"):
-        if getattr(args, option) == "":
-            fail(f"--{option.replace('_', '-')} takes a path, not ''")
+    if "" in (args.run_dir, args.resume, args.out, args.record):
+        fail("--run-dir, --resume, --out and --record take a path, not ''")
     if args.threads and args.threads > most_threads():
-        fail(f"--threads {args.threads}: this machine can start at most {most_threads()} now (an engine of at least "
-             f"{ENGINE_MB} MB each in its available memory, and 4 processes each under its process limit)")
+        fail(f"--threads {args.threads}: this machine can start at most {most_threads()} now ({ENGINE_MB} MB and 4 "
+             f"processes each)")
     if args.record is not None:
         if not args.eval or len(args.eval) != 1:
             fail("--record goes with --eval of one checkpoint")
@@ -1520,8 +1476,7 @@ def parse_args(argv):
 
 
 def most_threads():
-    """The most worker threads this machine can start now: an engine (ENGINE_MB) each in its available memory, and 4
-    processes each (an engine's threads) under the user's process limit (-1: none)."""
+    """Most worker threads startable now: ENGINE_MB each of available memory, 4 processes each under RLIMIT_NPROC."""
     processes, free = resource.getrlimit(resource.RLIMIT_NPROC)[0], math.inf
     with contextlib.suppress(OSError, StopIteration, ValueError), open("/proc/meminfo") as f:   # Linux
         free = int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) / 1024
@@ -1572,8 +1527,7 @@ def parse_task_options(texts):
             fail(f"--task {name!r}: the name of {'a built-in task' if name in BUILT_IN else 'another --task'}; "
                  f"choose another")
         pickups = None
-        counted = re.fullmatch(r"(.*):pickups=([^:]*)", rest)
-        if counted:
+        if counted := re.fullmatch(r"(.*):pickups=([^:]*)", rest):
             rest = counted.group(1)
             try:
                 pickups = non_negative_float(counted.group(2))
@@ -1673,8 +1627,7 @@ def main(argv=None):
 
 
 def command(args, command_line):
-    """The one command the arguments give: every input checked before the engines' folder is made, a stop looked
-    at between phases (stop_point) -> 0."""
+    """The arguments' one command: every input checked before the engines' folder is made, stop_point between phases."""
     stop_point()
     if args.plot:
         if not args.out:
@@ -1724,9 +1677,8 @@ def command(args, command_line):
     if args.benchmark:
         benchmark(config, args.benchmark)
         return 0
-    print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  "
-          f"eta^p={config['lr_perception']:.2e}  "
-          + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
+    print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  eta^p="
+          f"{config['lr_perception']:.2e}  " + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
           + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
     _, run = train(config, resume_state=state)
     return 128 + run.stopped if run.stopped else 0
@@ -1734,6 +1686,5 @@ def command(args, command_line):
 
 if __name__ == "__main__":
     status = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    sys.stdout.flush()   # stderr is flushed by every print to it
     os._exit(status)     # not the interpreter's exit, which would tear down a thread left in a stalled start under it

@@ -809,7 +809,7 @@ BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and 
     "record in no folder": (lambda d, r, m: ["--eval", "a.pt", "--record", "/proc/nope/x.webp"],
                             "its folder is not a folder this process can write in"),
     "empty run folder": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", ""],
-                         "--run-dir takes a path, not ''"),
+                         "--run-dir, --resume, --out and --record take a path, not ''"),
     "more threads than the machine starts": (lambda d, r, m: ["--threads", "100000", "--steps", "10"],
                                              "--threads 100000: this machine can start at most"),
     "run folder in /proc": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"],
@@ -1024,7 +1024,7 @@ def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_st
             assert run.restarts == {"s": 1} and made.count("s") == 3 and min(counters.values()) > 300, counters
         else:
             started = time.time()
-            with pytest.raises(msc.Exit, match="the s game failed to start 5 times in a row"):
+            with pytest.raises(msc.Exit, match="the s game failed to start 5 times: its engine did not answer"):
                 msc.train(config, make_env=engine)
             assert time.time() - started < 5 * (1 + 1) + 5 and made.count("s") >= 5
         assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
@@ -1724,7 +1724,7 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
     if when == "while stopping":
-        lines_until(proc.stderr, "stopping the workers and writing a checkpoint")
+        lines_until(proc.stderr, "SIGINT: stopping (again to quit at once)")
         time.sleep(msc.SAME_SIGNAL_SECONDS + 0.1)                # not timeout(1)'s echo of the first
     else:
         lines_until(proc.stdout, "checkpoint:")
@@ -2158,6 +2158,25 @@ def test_battle_scripted_aim_kills_more_than_the_starting_imps_and_timeout():
     game.close()
     assert steps == 10500 // msc.FRAME_SKIP
     assert kills > make_battle.N_IMPS, kills
+
+
+def test_a_game_plays_on_a_new_engine_every_engine_episodes_episodes(monkeypatch):
+    """An engine's memory grows with its episodes (0.28 MB a thousand, results/robustness.md): DoomTask starts a new
+    one every ENGINE_EPISODES, the old one closed, and the episodes go on."""
+    monkeypatch.setattr(msc, "ENGINE_EPISODES", 3)
+    game = msc.DoomTask("s", 1)
+    engines = [game.engine]
+    try:
+        for episode in range(1, 8):
+            frame = game.reset()
+            reward, done, _ = game.step(0)
+            assert frame.shape == (msc.HEIGHT, msc.WIDTH) and not done
+            if game.engine != engines[-1]:
+                engines.append(game.engine)
+        assert len({pid for pid, _ in engines}) == 3, engines            # new at the 3rd and the 6th reset
+        assert not surviving([pid for pid, _ in engines[:-1]]), "a replaced engine still runs"
+    finally:
+        game.close()
 
 
 def test_medkit_bonus_pays_each_health_rise_on_top_of_the_maps_reward():
