@@ -808,10 +808,7 @@ BAD_INPUT = {   # case -> (argv, made from the test's folder, the small run and 
     "record not webp": (lambda d, r, m: ["--eval", "a.pt", "--record", "x.gif"], "FILE.webp"),
     "record in no folder": (lambda d, r, m: ["--eval", "a.pt", "--record", "/proc/nope/x.webp"],
                             "its folder is not a folder this process can write in"),
-    "empty run folder": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", ""],
-                         "--run-dir, --resume, --out and --record take a path, not ''"),
-    "more threads than the machine starts": (lambda d, r, m: ["--threads", "100000", "--steps", "10"],
-                                             "--threads 100000: this machine can start at most"),
+
     "run folder in /proc": (lambda d, r, m: ["--target", "s", "--subtasks", "none", "--run-dir", "/proc/x"],
                             "run folder /proc/x cannot be made"),
     "run folder is a file": (lambda d, r, m: (d / "afile").write_text("mine") and ["--target", "s", "--subtasks",
@@ -885,6 +882,25 @@ def test_bad_input_exits_2_with_one_line_before_any_work(case, tmp_path, small_r
     assert code == 2 and len(err.splitlines()) == 1 and err.startswith("msc_a3c.py: error: "), err
     assert words in err, err
     assert sorted(os.listdir(tmp_path)) == before and not engine_pids(os.getpid())   # not even ./_vizdoom/
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--threads", "100000", "--steps", "10"], "--threads 100000: this machine can start at most"),
+    (["--target", "s", "--subtasks", "none", "--run-dir", ""], "--run-dir, --resume, --out and --record take a path")])
+def test_input_whose_refusal_guards_the_machine_is_refused_before_any_engine_starts(tmp_path, args, words):
+    """Not refused, these would train (100,000 threads start engines until the machine gives out; an empty folder
+    name, the default 16 threads): the command runs in its own process group, killed with it once an engine starts."""
+    proc = launch(args)
+    deadline = time.time() + left(60)
+    while proc.poll() is None:
+        if engine_pids(proc.pid) or time.time() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(left(10))
+            pytest.fail(f"{args} was not refused before an engine started")
+        time.sleep(0.05)
+    err = proc.stderr.read()
+    assert proc.returncode == 2 and len(err.splitlines()) == 1 and words in err, err
+    assert os.listdir(tmp_path) == []                                  # no run folder, not even ./_vizdoom/
 
 
 def test_bad_input_of_a_real_process_leaves_an_existing_run_dir_untouched(tmp_path):
@@ -1028,6 +1044,29 @@ def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_st
                 msc.train(config, make_env=engine)
             assert time.time() - started < 5 * (1 + 1) + 5 and made.count("s") >= 5
         assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
+    finally:
+        never.set()
+
+
+def test_a_thread_that_never_leaves_a_stopped_run_is_named_and_the_run_still_ends(tmp_path, monkeypatch,
+                                                                                  signals_handled):
+    """A thread stuck where no watchdog looks (here a step that waits without asking its engine): once the run stops,
+    run_workers waits JOIN_TICKS for it, then names it in an error after the last checkpoint: the run ends."""
+    monkeypatch.setattr(msc, "JOIN_TICKS", 8)                      # 2 s
+    config = tiny_config(tmp_path, "--steps", "100000")
+    never, ctrl_c = threading.Event(), threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGINT))
+
+    class Hangs(CueEnv):
+        def step(self, action):
+            if self.task == "s":
+                never.wait(left(60))
+            return super().step(action)
+    try:
+        started = time.time()
+        ctrl_c.start()                                              # a Ctrl-C 2 s in, the s threads stuck by then
+        with pytest.raises(msc.Exit, match=r"worker-\d-s did not stop 2 s after the run"):
+            msc.train(config, make_env=Hangs)
+        assert time.time() - started < 20 and os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
     finally:
         never.set()
 
