@@ -351,9 +351,9 @@ RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower s
 PLOT_SMOOTH, PLOT_POINTS = 20, 200   # episodes in the plots' moving average; T_i at which a curve's seeds are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
 ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
-CLEANER_SECONDS = 0.1          # how often the cleaner looks for the trainer's new engines
+CLEANER_SECONDS = 0.25         # how often the cleaner looks for the trainer's new engines
 ENGINE_EPISODES = 10_000       # episodes an engine plays before a new one takes its place (DoomTask.reset)
-ENGINE_MB = 50                 # an engine's least resident memory once playing (Shoot 17 MB new, 35-48 in a run)
+ENGINE_MB = 50                 # --threads' memory budget an engine (resident: 17 MB new, about 20-66 playing)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 CSV_FIELDS = ["wall_time", "task", "thread", "T", "T_i", "reward", "length", "health", "kills", "items", "medkits"]
 
@@ -493,7 +493,7 @@ def preprocess(screen):
 
 class DoomTask:
     """One ViZDoom game of one task; a step repeats its action m tics. medkit_bonus: raw reward per rise of health."""
-    asked = answered = 0    # asked > answered while a step or reset waits on the engine (for good if it raised)
+    asked, answered, left = 0, 0, False   # asked > answered: a call waits on the engine; left: by watch_engines
 
     def __init__(self, task, seed, medkit_bonus=0):
         self.spec = TASKS[task]
@@ -528,6 +528,8 @@ class DoomTask:
         if self.episodes % ENGINE_EPISODES == 0:   # an engine grows by 0.28 MB a thousand episodes, for good (measured)
             self.game.close()
             self.start(self.seed + 7919 * (self.episodes // ENGINE_EPISODES))   # the restarts' seed rule (worker)
+            if self.left:                          # replaced while it started: its thread leaves (worker)
+                raise vizdoom.ViZDoomIsNotRunningException("left while its new engine started")
         if seed is not None:
             self.game.set_seed(seed)
             self.rng = np.random.default_rng(seed)
@@ -569,6 +571,7 @@ class DoomTask:
 
     def kill(self):
         """SIGKILL the engine, if it still runs: watch_engines' remedy for one that stopped answering."""
+        self.left = True
         kill_engine(*self.engine)
 
 
@@ -632,8 +635,8 @@ def start_engine_cleaner():
 
 
 # --- Signals: one handler for the whole program ----------------------------
-# A stop is state, never an exception thrown into running code (an `except` could eat it): the first signal, when it
-# came, if the last checkpoint is written; read by stop_point between phases and run_workers each tick; main clears it.
+# A stop is state, not an exception thrown into running code (an `except` could eat it): the first signal, when it
+# came, if the last checkpoint is written; stop_point reads it between phases, run_workers each tick, main at the end.
 SIGNALS = types.SimpleNamespace(first=None, at=0.0, written=False)
 
 
@@ -832,16 +835,15 @@ class Run:
 
 # --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
 class Starting:
-    """A start-up as watch_engines sees it: one call unanswered till the game is made. Its kill does nothing: an engine
-    dying in its start-up crashes ViZDoom 1.3.2 (close() reads unmade state; see test_msc.py): left to the cleaner."""
+    """A start as watch_engines sees it: one call unanswered till the game is made; its kill does nothing (worker)."""
     asked, answered, kill = 1, 0, staticmethod(lambda: None)
 
 
 def worker(run, thread_id, replaced=False):
     """Its game and RNG (new seeds if replacing), then run.body; an engine error replaces it, others stop the run."""
     task = run.threads[thread_id]
-    # Signals go to the main thread; the engines started here inherit the mask, so that a terminal's Ctrl-C to the
-    # process group cannot kill one in its start-up (the crash above) or its step: the trainer ends them itself.
+    # An engine that dies in its start-up crashes ViZDoom 1.3.2 (close() reads unmade state; test_msc.py): none is
+    # killed then (Starting); signals go to the main thread, and the engines started here inherit this mask.
     signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     torch.set_num_threads(1)
     batch_scheduling()
@@ -875,18 +877,18 @@ def worker(run, thread_id, replaced=False):
 def replace(run, thread_id, game, why):
     """The one restart path: take `game` from its thread once (worker and watchdog may both see it dead); unless the run
     stops, queue a new worker -> None if taken, else whether queued. MAX_GAME_STARTS failed starts in a row stop it."""
-    task = run.threads[thread_id]
     with run.lock:
         if run.games.get(thread_id) is not game:
             return None
         run.games[thread_id] = None                   # so the old thread leaves if it ever wakes
+        if run.stop.is_set():                         # stopping: nothing is counted or started
+            return False
         run.failed_starts[thread_id] = run.failed_starts[thread_id] + 1 if isinstance(game, Starting) else 0
         if run.failed_starts[thread_id] >= MAX_GAME_STARTS:
-            run.errors.append(f"thread {thread_id}: the {task} game failed to start {MAX_GAME_STARTS} times: {why}")
+            run.errors.append(f"thread {thread_id} ({run.threads[thread_id]}): {MAX_GAME_STARTS} starts failed: {why}")
             run.stop.set()
-        if run.stop.is_set():
             return False
-        run.restarts[task] += 1
+        run.restarts[run.threads[thread_id]] += 1
         run.replace.append(thread_id)
         return True
 
@@ -894,7 +896,8 @@ def replace(run, thread_id, game, why):
 def watch_engines(run, workers, seen):
     """Replace the workers whose engine has left a call unanswered STALL_SECONDS; seen: thread -> (call, ticks)."""
     # An engine killed holding its message queue's lock leaves its game waiting for good (ViZDoom 1.3.2 raises nothing;
-    # results/robustness.md), as does a start never answered (no deadline there): the engine killed, the thread left.
+    # results/robustness.md), as does a start never answered (no deadline there): the thread left, its engine killed
+    # (not a start's: Starting), a new rollout slot in place of any it held.
     limit = STOP_STALL_SECONDS if run.stop.is_set() else STALL_SECONDS
     for thread_id, game in list(run.games.items()):
         waiting = game is not None and game.asked > game.answered and thread_id in workers
@@ -992,7 +995,6 @@ def status_line(run, started, history):
 def train(config, make_env=None, resume_state=None):
     """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
     run = Run("run", make_env or training_games(config), config, resume_state)
-    stop_point()
     start = dict(run.counters)                        # the checkpoint's, or zero
     kept = cut_episodes(run.dir, start)
     csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
@@ -1453,8 +1455,7 @@ def parse_args(argv):
     if "" in (args.run_dir, args.resume, args.out, args.record):
         fail("--run-dir, --resume, --out and --record take a path, not ''")
     if args.threads and args.threads > most_threads():
-        fail(f"--threads {args.threads}: this machine can start at most {most_threads()} now ({ENGINE_MB} MB and 4 "
-             f"processes each)")
+        fail(f"--threads {args.threads}: at most {most_threads()} can start here ({ENGINE_MB} MB, 4 processes each)")
     if args.record is not None:
         if not args.eval or len(args.eval) != 1:
             fail("--record goes with --eval of one checkpoint")
@@ -1477,10 +1478,10 @@ def parse_args(argv):
 
 def most_threads():
     """Most worker threads startable now: ENGINE_MB each of available memory, 4 processes each under RLIMIT_NPROC."""
-    processes, free = resource.getrlimit(resource.RLIMIT_NPROC)[0], math.inf
+    processes, free = resource.getrlimit(resource.RLIMIT_NPROC)[0], 2 ** 40   # MB; no bound where it is not known
     with contextlib.suppress(OSError, StopIteration, ValueError), open("/proc/meminfo") as f:   # Linux
-        free = int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) / 1024
-    return min(free // ENGINE_MB, processes // 4 if processes >= 0 else math.inf)
+        free = int(next(line for line in f if line.startswith("MemAvailable:")).split()[1]) // 1024
+    return min(free // ENGINE_MB, processes // 4 if processes >= 0 else 2 ** 40)
 
 
 def optional(module, option, package):
@@ -1616,7 +1617,8 @@ def main(argv=None):
         for s in STOP_SIGNALS:
             signal.signal(s, on_signal)
     try:
-        return command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
+        status = command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
+        return 128 + SIGNALS.first if SIGNALS.first else status   # a stop heard in a last step (--plot's, say)
     except Exit as stop:
         if stop.args[0]:
             print(f"msc_a3c.py: {stop.args[0]}", file=sys.stderr, flush=True)
@@ -1628,7 +1630,6 @@ def main(argv=None):
 
 def command(args, command_line):
     """The arguments' one command: every input checked before the engines' folder is made, stop_point between phases."""
-    stop_point()
     if args.plot:
         if not args.out:
             fail("--plot needs --out FILE.png")
@@ -1666,7 +1667,6 @@ def command(args, command_line):
              f"there ({error.strerror}); run from a writable folder")
     if not (args.eval or args.benchmark):     # at once: a stop from here on leaves a folder that --resume continues
         write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
-    stop_point()
     global ENGINE_CLEANER
     if command_line and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
         ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it

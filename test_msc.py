@@ -6,6 +6,7 @@ environment, real ViZDoom runs, and the faults a long run must survive.
 import collections
 import contextlib
 import csv
+import ctypes
 import glob
 import gzip
 import json
@@ -885,7 +886,7 @@ def test_bad_input_exits_2_with_one_line_before_any_work(case, tmp_path, small_r
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--threads", "100000", "--steps", "10"], "--threads 100000: this machine can start at most"),
+    (["--threads", "100000", "--steps", "10"], "--threads 100000: at most"),
     (["--target", "s", "--subtasks", "none", "--run-dir", ""], "--run-dir, --resume, --out and --record take a path")])
 def test_input_whose_refusal_guards_the_machine_is_refused_before_any_engine_starts(tmp_path, args, words):
     """Not refused, these would train (100,000 threads start engines until the machine gives out; an empty folder
@@ -1012,7 +1013,7 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
             raise vizdoom.ViZDoomUnexpectedExitException("engine died at start")
         return CueEnv(task, seed)
 
-    with pytest.raises(msc.Exit, match="the s game failed to start 5 times"):
+    with pytest.raises(msc.Exit, match=r"\(s\): 5 starts failed: ViZDoomUnexpectedExitException"):
         msc.train(config, make_env=broken_engine)
     # the s thread that gave up tried five times; the other s thread stopped trying when the run stopped
     s_threads = sorted(n for name, n in starts.items() if name.endswith("-s"))
@@ -1025,10 +1026,11 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
 def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_starts(tmp_path, monkeypatch, case):
     monkeypatch.setattr(msc, "STALL_SECONDS", 1.0)
     config = tiny_config(tmp_path, "--steps", "300")
-    never, made, lock = threading.Event(), [], threading.Lock()
+    never, made, lock, first = threading.Event(), [], threading.Lock(), []
 
     def engine(task, seed):                          # an s start whose engine never answers: once, or every time
         with lock:
+            first.append(first[0] if first else time.time())
             made.append(task)
             stalls = task == "s" and (case == "every time" or made.count("s") == 1)
         if stalls:
@@ -1039,10 +1041,9 @@ def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_st
             counters, run = msc.train(config, make_env=engine)
             assert run.restarts == {"s": 1} and made.count("s") == 3 and min(counters.values()) > 300, counters
         else:
-            started = time.time()
-            with pytest.raises(msc.Exit, match="the s game failed to start 5 times: its engine did not answer"):
+            with pytest.raises(msc.Exit, match=r"\(s\): 5 starts failed: its engine did not answer"):
                 msc.train(config, make_env=engine)
-            assert time.time() - started < 5 * (1 + 1) + 5 and made.count("s") >= 5
+            assert time.time() - first[0] < 5 * (1 + 1) + 5 and made.count("s") >= 5   # from the first start
         assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
     finally:
         never.set()
@@ -1054,16 +1055,19 @@ def test_a_thread_that_never_leaves_a_stopped_run_is_named_and_the_run_still_end
     run_workers waits JOIN_TICKS for it, then names it in an error after the last checkpoint: the run ends."""
     monkeypatch.setattr(msc, "JOIN_TICKS", 8)                      # 2 s
     config = tiny_config(tmp_path, "--steps", "100000")
-    never, ctrl_c = threading.Event(), threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGINT))
+    never, stuck, lock = threading.Event(), [], threading.Lock()
 
     class Hangs(CueEnv):
         def step(self, action):
             if self.task == "s":
+                with lock:                                          # a Ctrl-C once both s threads are stuck
+                    stuck.append(self)
+                    if len(stuck) == 2:
+                        os.kill(os.getpid(), signal.SIGINT)
                 never.wait(left(60))
             return super().step(action)
     try:
         started = time.time()
-        ctrl_c.start()                                              # a Ctrl-C 2 s in, the s threads stuck by then
         with pytest.raises(msc.Exit, match=r"worker-\d-s did not stop 2 s after the run"):
             msc.train(config, make_env=Hangs)
         assert time.time() - started < 20 and os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
@@ -1679,9 +1683,15 @@ def launch(args, patch=""):
                 "sys.argv = sys.argv[1:]; status = msc_a3c.main(); sys.stdout.flush(); sys.stderr.flush(); "
                 "os._exit(status)", *argv]                                  # as msc_a3c.py's own __main__
     proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=killed_with_the_tests)
     STARTED.append(proc)
     return proc
+
+
+def killed_with_the_tests():
+    """In the child: SIGKILL when the test process dies (pytest-timeout's thread method ends it with os._exit, which
+    runs no teardown), so that no trainer outlives the suite."""
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)                     # PR_SET_PDEATHSIG
 
 
 def start_training(run_dir, threads="2", steps="1000000", patch="", tasks=("s", "c"), extra=(), wait=True):
@@ -1856,8 +1866,9 @@ def test_an_engine_that_never_answers_its_start_is_left_and_its_thread_replaced(
     STALL_SECONDS, leaves its engine alone (Starting: killing it would crash the trainer) and starts the thread
     again; the cleaner kills the engine once the trainer has gone."""
     run_dir = tmp_path / "stuck"
+    stall = 3 if end == "at its thresholds" else 600            # stopping: STOP_STALL_SECONDS alone applies
     proc = start_training(run_dir, steps="3000" if end == "at its thresholds" else "1000000",
-                          patch="msc_a3c.STALL_SECONDS = 3", tasks=("s", "none"), wait=False)
+                          patch=f"msc_a3c.STALL_SECONDS = {stall}", tasks=("s", "none"), wait=False)
     victim = first_engine(proc)
     os.kill(victim, signal.SIGSTOP)
     stopped = time.time()
@@ -1976,7 +1987,8 @@ def signal_at(sig, where, wrapper="lambda *a, **k: ({kill}, f(*a, **k))[1]"):
     kill = f"(print('signal sent at', __import__('time').time(), file=sys.stderr, flush=True), os.kill(os.getpid(), " \
            f"{int(sig)}))"
     module, _, name = where.rpartition(".")
-    return f"import torch; f = {where}; {module}.{name} = " + wrapper.format(kill=kill)
+    once = f"(sent or (sent.append(1), {kill}))"                   # the first call only: no second signal
+    return f"import torch; sent = []; f = {where}; {module}.{name} = " + wrapper.format(kill=once)
 
 
 def ended_within(err, seconds):
@@ -2204,16 +2216,16 @@ def test_a_game_plays_on_a_new_engine_every_engine_episodes_episodes(monkeypatch
     one every ENGINE_EPISODES, the old one closed, and the episodes go on."""
     monkeypatch.setattr(msc, "ENGINE_EPISODES", 3)
     game = msc.DoomTask("s", 1)
-    engines = [game.engine]
+    engines = [engine_pids(os.getpid())]                             # ps's view, not the code's own
     try:
         for episode in range(1, 8):
             frame = game.reset()
             reward, done, _ = game.step(0)
             assert frame.shape == (msc.HEIGHT, msc.WIDTH) and not done
-            if game.engine != engines[-1]:
-                engines.append(game.engine)
-        assert len({pid for pid, _ in engines}) == 3, engines            # new at the 3rd and the 6th reset
-        assert not surviving([pid for pid, _ in engines[:-1]]), "a replaced engine still runs"
+            if surviving(engines[-1], wait=0) != engines[-1]:
+                engines.append(engine_pids(os.getpid()))
+        assert [len(e) for e in engines] == [1, 1, 1] and len({e[0] for e in engines}) == 3, engines   # 3rd, 6th
+        assert not surviving([e[0] for e in engines[:-1]]), "a replaced engine still runs"
     finally:
         game.close()
 
