@@ -1970,7 +1970,7 @@ def test_a_trainer_killed_after_its_checkpoint_resumes_with_no_row_of_the_future
     kept = [r for r in killed if int(r["T"]) <= counters["T"]]
     lost = killed[len(kept):]
     assert killed[:len(kept)] == kept and len(lost) >= 3 and all(int(r["T"]) > counters["T"] for r in lost)
-    steps = max(counters["s"], counters["c"]) + 300
+    steps = max(counters["s"], counters["c"]) + 2000            # an s episode lasts at most 525 steps: one ends
     result = cli("--resume", str(run_dir), "--steps", str(steps), timeout=120)
     assert result.returncode == 0, result.stderr
     rows = list(csv.DictReader(open(run_dir / "episodes.csv")))
