@@ -645,7 +645,7 @@ def on_signal(signum, _frame):
     now = time.time()
     if SIGNALS.written or SIGNALS.first is not None and now - SIGNALS.at >= SAME_SIGNAL_SECONDS:
         os._exit(128 + signum)
-    if SIGNALS.first is None:                 # a repeat within SAME_SIGNAL_SECONDS: timeout(1)'s echo of the first
+    if SIGNALS.first is None:                 # else a repeat within SAME_SIGNAL_SECONDS: timeout(1)'s echo
         SIGNALS.first, SIGNALS.at = signum, now   # said at once by a raw write: a print could land inside main's own
         os.write(2, f"\n{signal.Signals(signum).name}: stopping (again to quit at once)\n".encode())
 
