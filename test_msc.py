@@ -1030,7 +1030,7 @@ def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_st
 
     def engine(task, seed):                          # an s start whose engine never answers: once, or every time
         with lock:
-            first.append(first[0] if first else time.time())
+            first[:] = first or [time.time()]                      # when the first start began
             made.append(task)
             stalls = task == "s" and (case == "every time" or made.count("s") == 1)
         if stalls:
