@@ -1618,7 +1618,7 @@ def main(argv=None):
             signal.signal(s, on_signal)
     try:
         status = command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
-        return 128 + SIGNALS.first if SIGNALS.first else status   # a stop heard in a last step (--plot's, say)
+        return 128 + SIGNALS.first if SIGNALS.first and not SIGNALS.written else status   # a stop in --plot, say
     except Exit as stop:
         if stop.args[0]:
             print(f"msc_a3c.py: {stop.args[0]}", file=sys.stderr, flush=True)
