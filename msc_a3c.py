@@ -350,8 +350,7 @@ RECORD_CAPTION = 24            # pixel rows below the screen for the two caption
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH, PLOT_POINTS = 20, 200   # episodes in the plots' moving average; T_i at which a curve's seeds are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
-ENGINE_CLEANER = None          # main's pipe to the engine cleaner (start_engine_cleaner), if it started one
-CLEANER_SECONDS = 0.25         # how often the cleaner looks for the trainer's new engines
+ENGINE_MARK = "MSC_A3C_TRAINER"  # environment variable naming an engine's trainer (start_engine_cleaner)
 ENGINE_EPISODES = 10_000       # episodes an engine plays before a new one takes its place (DoomTask.reset)
 ENGINE_MB = 50                 # --threads' memory budget an engine (resident: 17 MB new, about 20-66 playing)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -518,8 +517,8 @@ class DoomTask:
         game.set_seed(seed % (2 ** 31))
         os.makedirs(ENGINE_FOLDER, exist_ok=True)   # engines started at once race to make it, and a loser segfaults
         game.init()
-        self.engine = next(((pid, started) for pid, (started, instance) in engines_of(os.getpid()).items()
-                            if instance == game.get_instance_id()), (None, 0))   # by pid and start time (kill)
+        mine = engines_where(lambda _, instance: instance == game.get_instance_id())
+        self.engine = next(((pid, started) for pid, (started, _) in mine.items()), (None, 0))   # to kill it, if need be
 
     def reset(self, seed=None):
         """Start an episode (on a random map, for random starts) -> its first frame; seed (--eval): decides it alone."""
@@ -581,17 +580,16 @@ def training_games(config):
 
 
 # --- Engine processes: found, watched and never left behind ----------------
-def engines_of(parent):
-    """The vizdoom engines among a process's children (every thread's): pid -> (start time, +viz_instance_id)."""
+def engines_where(match):
+    """The vizdoom engines (Linux) whose environment and +viz_instance_id pass match -> pid -> (start time, id)."""
     engines = {}
-    with contextlib.suppress(OSError):                # Linux only; or the process has gone
-        for thread in os.listdir(f"/proc/{parent}/task"):
-            with contextlib.suppress(OSError), open(f"/proc/{parent}/task/{thread}/children") as children:
-                for pid in children.read().split():
-                    with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as f:
-                        words = f.read().split(b"\0")
-                        if os.path.basename(words[0]) == b"vizdoom":
-                            engines[int(pid)] = (start_time(pid), words[words.index(b"+viz_instance_id") + 1].decode())
+    for pid in filter(str.isdigit, os.listdir("/proc") if os.path.isdir("/proc") else ()):   # none: not Linux
+        with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as cmdline, \
+                open(f"/proc/{pid}/environ", "rb") as env:
+            started, words = start_time(pid), cmdline.read().split(b"\0")
+            instance = words[words.index(b"+viz_instance_id") + 1].decode()
+            if os.path.basename(words[0]) == b"vizdoom" and match(env.read().split(b"\0"), instance):
+                engines[int(pid)] = (started, instance)
     return engines
 
 
@@ -610,26 +608,27 @@ def kill_engine(pid, started):
 
 
 def start_engine_cleaner():
-    """Fork the engine cleaner (Linux) -> our pipe end, held till this process ends, however it ends. It notes our
-    engines every CLEANER_SECONDS; when the pipe closes, it SIGKILLs the live ones and removes their shared memory."""
-    read, write, trainer = *os.pipe(), os.getpid()
+    """Fork the engine cleaner (Linux), our end of its pipe open till this process ends, however it ends. Our engines
+    inherit ENGINE_MARK in their environment; when the pipe closes, it SIGKILLs each and removes its shared memory."""
+    read, held, trainer = *os.pipe(), os.getpid()   # held: our end, never closed
+    os.environ[ENGINE_MARK] = f"{trainer}:{start_time(trainer)}"   # this process's own (not a parent's), before
+    mark = f"{ENGINE_MARK}={os.environ[ENGINE_MARK]}".encode()      # any engine: each has it from its birth
     if os.fork() > 0:
-        os.close(read)
-        return write
+        return os.close(read)
     try:                                   # the cleaner: plain Python only, no torch, no threads
         os.closerange(3, read)             # nothing but the pipe: not the run folder's lock, say
         os.closerange(read + 1, os.sysconf("SC_OPEN_MAX"))
         os.setsid()                        # a session of its own, deaf to Ctrl-C and SIGTERM: what stops the
         for s in STOP_SIGNALS:             # trainer's group leaves it to clean up
             signal.signal(s, signal.SIG_IGN)
-        engines = {}
-        while not select.select([read], [], [], CLEANER_SECONDS)[0]:   # readable: closed, the trainer has gone
-            engines.update(engines_of(trainer))
-        for pid, (started, instance_id) in engines.items():
-            kill_engine(pid, started)
-            for kind in ("SM", "MQCtr", "MQDoom"):   # ViZDoom's shared memory and its two message queues
-                with contextlib.suppress(OSError):
-                    os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
+        select.select([read], [], [])      # readable: closed, the trainer has gone (its engines live on, orphaned)
+        for _ in range(3):                 # again: an engine caught in its exec has no command line yet
+            for pid, (started, instance_id) in engines_where(lambda env, _: mark in env).items():
+                kill_engine(pid, started)
+                for kind in ("SM", "MQCtr", "MQDoom"):   # ViZDoom's shared memory and its two message queues
+                    with contextlib.suppress(OSError):
+                        os.unlink(f"/dev/shm/ViZDoom{kind}{instance_id}")
+            time.sleep(TICK_SECONDS)
     finally:
         os._exit(0)
 
@@ -1667,9 +1666,8 @@ def command(args, command_line):
              f"there ({error.strerror}); run from a writable folder")
     if not (args.eval or args.benchmark):     # at once: a stop from here on leaves a folder that --resume continues
         write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
-    global ENGINE_CLEANER
-    if command_line and ENGINE_CLEANER is None and hasattr(os, "fork") and os.path.isdir("/proc"):
-        ENGINE_CLEANER = start_engine_cleaner()    # the command line: engines never outlive it
+    if command_line and hasattr(os, "fork") and os.path.isdir("/proc"):
+        start_engine_cleaner()                     # the command line: engines never outlive it
     if args.eval:
         evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
                          eval_out, args.record, args.threads or CORES)

@@ -1852,11 +1852,11 @@ def test_an_engine_that_dies_or_stops_answering_is_replaced_and_the_run_goes_on(
 
 
 def first_engine(proc):
-    """The pid of `proc`'s first engine, found within a millisecond of its start: before its first answer."""
+    """The pid of `proc`'s first engine, found within milliseconds of its start: before its first answer."""
     deadline = time.time() + left(30)
-    while not (pids := msc.engines_of(proc.pid)):
+    while not (pids := engine_pids(proc.pid)):
         assert proc.poll() is None and time.time() < deadline, "no engine started"
-        time.sleep(0.0005)
+        time.sleep(0.001)
     return min(pids)
 
 
@@ -2087,22 +2087,25 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
             "eval": ["--eval", os.path.join(HERE, "results", "paper", "runs", "battle+none-seed1", "agent.pt"),
                      "--episodes", "1000", "--threads", "2", "--out", str(tmp_path / "table.csv")],
             "benchmark": ["--target", "s", "--subtasks", "none", "--threads", "2", "--benchmark", "60"]}[command]
-    # The command line, which says on stderr when each game has started; SIGUSR1: a crash of the trainer's own making.
+    # The command line, which says on stderr as each engine starts; SIGUSR1: a crash of the trainer's own making.
     argv = [sys.executable, "-c", "import os, signal, sys; sys.path.insert(0, sys.argv[1]); "
-            "import msc_a3c; signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); init = msc_a3c.DoomTask.__init__; "
-            "msc_a3c.DoomTask.__init__ = lambda *a: (init(*a), print('game started', file=sys.stderr, flush=True))[0]; "
+            "import msc_a3c; signal.signal(signal.SIGUSR1, lambda *_: os._exit(3)); start = msc_a3c.DoomTask.start; "
+            "msc_a3c.DoomTask.start = lambda *a: (os.write(2, b'game starting\\n'), start(*a))[1]; "
             "sys.argv = sys.argv[1:]; msc_a3c.main()", HERE, *args]
     bystander = battle_game()                 # another program's engine: it must be left alone
     bystanders = engine_pids(os.getpid())
     proc = None
     try:
         proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        # a start-up that stalls (seen once in many CI runs) is left by the trainer and started again (STALL_SECONDS)
-        started, lines = read_until(proc.stderr, "game started", msc.STALL_SECONDS + 10, times=2)
+        started, lines = read_until(proc.stderr, "game starting", 30, times=2)
         assert started, "".join(lines)
-        engines = engine_pids(proc.pid)
-        files = shared_memory_of(engines)
-        assert len(engines) >= 2 and all(os.path.exists(f) for f in files), (engines, files)   # 3: one left stalled
+        until, engines, files = time.time() + left(20), [], []   # the death comes within milliseconds of the
+        while len(engines) < 2 and time.time() < until:               # engines' birth, in their start
+            with contextlib.suppress(ValueError, OSError):            # an engine in its exec: no command line yet
+                found = engine_pids(proc.pid)
+                files, engines = shared_memory_of(found), found
+            time.sleep(0.001)
+        assert len(engines) >= 2 and any(map(os.path.exists, files)), (engines, files)   # the queues (memory: later)
         HARD_DEATH[death](proc)
         proc.wait(left(30))
         died = time.time()
@@ -2507,7 +2510,8 @@ def test_tensorboard_curves_are_the_episodes_and_status_lines_and_a_resume_goes_
             assert [v for _, v in scalars(f"task-{task}", measure)] == [float(r[measure]) for r in mine]
     speed = scalars("run", "agent steps per s")
     steps = [s for s, _ in speed]
-    assert len(speed) >= 2 and steps == sorted(steps) and all(v > 0 for _, v in speed)
+    assert len(speed) >= 2 and steps == sorted(steps) and speed[0][1] > 0   # 0 steps/s: a tick as the workers left
+    assert all((v > 0) == (step > before) for (before, _), (step, v) in zip(speed, speed[1:]))
     config = json.load(open(run_dir / "config.json"))
     before = [(step, value) for step, value in scalars("run", "learning rate/perception") if step <= first["T"]]
     assert before and all(value == pytest.approx(max(1e-4, 1e-3 - 9e-4 * step / 600)) for step, value in before)
