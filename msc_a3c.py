@@ -350,6 +350,7 @@ RECORD_CAPTION = 24            # pixel rows below the screen for the two caption
 RECORD_QUALITY = 70            # WebP quality: 4 to 5 kB a Battle frame; lower settings save little
 PLOT_SMOOTH, PLOT_POINTS = 20, 200   # episodes in the plots' moving average; T_i at which a curve's seeds are averaged
 ENGINE_FOLDER = "_vizdoom"     # ViZDoom's engine keeps its files in this folder of the working folder
+CHECKPOINT_FILE, CONFIG_FILE, EPISODES_FILE, LOCK_FILE = "checkpoint.pt", "config.json", "episodes.csv", "trainer.lock"
 ENGINE_MARK = "MSC_A3C_TRAINER"  # environment variable naming an engine's trainer (start_engine_cleaner)
 ENGINE_EPISODES = 10_000       # episodes an engine plays before a new one takes its place (DoomTask.reset)
 ENGINE_MB = 50                 # --threads' memory budget an engine (resident: 17 MB new, about 20-66 playing)
@@ -655,7 +656,7 @@ def stop_point():
         raise Exit(None, 128 + SIGNALS.first)
 
 
-# --- The run: the network compiled, shared weights, rollout slots, worker threads ---
+# --- The network compiled, flat shared weights, rollout slots ---------------
 class OneTask(nn.Module):
     """MasterSlaveNet's forward and act for one task, typed for TorchScript over the same layers (tests: equal)."""
 
@@ -770,42 +771,310 @@ def batch_scheduling():
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
-class Run:
-    """What a command's threads share, each field said once with its readers; run_workers runs every command's."""
+# --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
+class Crew:
+    """What the runner and threads share, filled whole by a command: body(crew, thread_id, task, game, generator)."""
 
-    def __init__(self, kind, make_env, config=None, resume_state=None, threads=None, body=actor_learner, seed=None,
-                 net=None, episodes=0, record=None):
-        resume, tasks = resume_state or {}, config["tasks"] if config else []
-        # run_workers, worker, watch_engines: kind, each thread's task and body(run, thread_id, task, game, generator),
-        # the games' maker, the seed (new at each resume; a worker adds its number), RNG states, what threads hold.
-        self.kind, self.threads, self.body, self.make_env = kind, threads or config["thread_tasks"], body, make_env
-        self.seed = config["seed"] * 1000 + 1000003 * config["resumes"] if seed is None else seed
-        self.rng_states, self.games, self.generators = resume.get("rng_states", {}), {}, {}
+    def __init__(self, name, threads, body, make_env, seed, tasks=(), n_slots=0, rng_states=None):
+        self.name, self.threads, self.body, self.make_env, self.seed = name, threads, body, make_env, seed
+        self.rng_states, self.games, self.generators = rng_states or {}, {}, {}   # resumed ones; by thread
         self.lock, self.stop, self.errors, self.ready = threading.Lock(), threading.Event(), [], 0
         self.restarts, self.replace = collections.Counter(), collections.deque()   # by task; threads to start
         self.failed_starts = collections.Counter()          # by thread: starts in a row that failed or stalled
-        # Algorithm 1's globals (actor_learner's contract), from a config and a checkpoint's state.
-        self.config, self.tasks, self.dir = config, tasks, config and config["run_dir"]
-        if config:
-            torch.manual_seed(config["seed"])               # the global shared theta^p, theta_1^d .. theta_k^d
-        self.shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks})) if config else {}
-        self.optimizers = {name: SharedRMSProp(flat) for name, flat in self.shared.items()}
-        for name, flat in self.shared.items() if resume else ():
-            flat.copy_(resume["params"][name])
-            self.optimizers[name].g.copy_(resume["rmsprop_g"][name])
-        self.counters = {"T": 0, **{t: 0 for t in tasks}, **resume.get("counters", {})}
-        self.thresholds = config["thresholds"] if config else {}
-        self.schedules = config and (config.get("schedules") or schedules(config))   # kept by a resume's --steps
-        n_slots = min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(self.threads)) if config else 0
-        self.slots, self.local = RolloutSlots(n_slots), [stop_point() or local_network(tasks) for _ in range(n_slots)]
-        # status_line, finite_gradient, log_episode (train's files), the wall time across resumes, the stopping signal.
-        self.total_steps, self.recent = sum(self.thresholds.values()), {t: collections.deque(maxlen=REWARD_WINDOW)
-                                                                        for t in tasks}
-        self.bad_updates, self.bad_in_a_row, self.log = collections.Counter(), collections.Counter(), None
-        self.started, self.stopped = time.time() - resume.get("elapsed", 0.0), None
-        # play_episodes: the agent, the episodes to play and in play (thread -> episode), outcomes, --record's screens.
-        self.net, self.queue, self.claims = net, collections.deque(range(episodes)), {}
-        self.results, self.record = [None] * episodes, record
+        self.tasks, self.slots = tasks, RolloutSlots(n_slots)   # theta' copies of these tasks, one a slot
+        self.local = [stop_point() or local_network(tasks) for _ in range(n_slots)]
+
+
+class Starting:
+    """A start as watch_engines sees it: one call unanswered till the game is made; its kill does nothing (worker)."""
+    asked, answered, kill = 1, 0, staticmethod(lambda: None)
+
+
+def worker(crew, thread_id, replaced=False):
+    """Its game and RNG (new seeds if replacing), then the body; an engine error replaces it, others stop the run."""
+    task = crew.threads[thread_id]
+    # An engine that dies in its start-up crashes ViZDoom 1.3.2 (close() reads unmade state; test_msc.py): none is
+    # killed then (Starting); signals go to the main thread, and the engines started here inherit this mask.
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    torch.set_num_threads(1)
+    batch_scheduling()
+    seed = crew.seed + thread_id + (7919 * crew.restarts[task] if replaced else 0)
+    generator = torch.Generator().manual_seed(seed)
+    if thread_id in crew.rng_states and not replaced:   # --resume: the action sampling goes on where it was
+        generator.set_state(crew.rng_states[thread_id])
+    crew.generators[thread_id] = generator
+    starting = crew.games[thread_id] = Starting()
+    game = None
+    try:
+        game = crew.make_env(task, seed)
+        with crew.lock:
+            if crew.games.get(thread_id) is not starting:   # left by watch_engines as stalled, and replaced
+                return
+            crew.games[thread_id] = game
+            crew.ready += 1
+        crew.body(crew, thread_id, task, game, generator)
+    except ENGINE_ERRORS as error:                    # the rollout or episode in progress is dropped
+        if replace(crew, thread_id, game or starting, f"{type(error).__name__}: {error}"):
+            print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
+                  file=sys.stderr, flush=True)
+    except BaseException as error:                                    # noqa: BLE001 - reported by main
+        crew.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
+        crew.stop.set()
+    finally:
+        if game is not None:
+            game.close()
+
+
+def replace(crew, thread_id, game, why):
+    """The one restart path: take `game` from its thread once (worker and watchdog may both see it dead); unless the run
+    stops, queue a new worker -> None if taken, else whether queued. MAX_GAME_STARTS failed starts in a row stop it."""
+    with crew.lock:
+        if crew.games.get(thread_id) is not game:
+            return None
+        crew.games[thread_id] = None                  # so the old thread leaves if it ever wakes
+        if crew.stop.is_set():                        # stopping: nothing is counted or started
+            return False
+        crew.failed_starts[thread_id] = crew.failed_starts[thread_id] + 1 if isinstance(game, Starting) else 0
+        if crew.failed_starts[thread_id] >= MAX_GAME_STARTS:
+            crew.errors.append(f"thread {thread_id} ({crew.threads[thread_id]}): {MAX_GAME_STARTS} starts failed: "
+                               f"{why}")
+            crew.stop.set()
+            return False
+        crew.restarts[crew.threads[thread_id]] += 1
+        crew.replace.append(thread_id)
+        return True
+
+
+def watch_engines(crew, workers, seen):
+    """Replace the workers whose engine has left a call unanswered STALL_SECONDS; seen: thread -> (call, ticks)."""
+    # An engine killed holding its message queue's lock leaves its game waiting for good (ViZDoom 1.3.2 raises nothing;
+    # results/robustness.md), as does a start never answered (no deadline there): the thread left, its engine killed
+    # (not a start's: Starting), a new rollout slot in place of any it held.
+    limit = STOP_STALL_SECONDS if crew.stop.is_set() else STALL_SECONDS
+    for thread_id, game in list(crew.games.items()):
+        waiting = game is not None and game.asked > game.answered and thread_id in workers
+        call = (game, game.asked) if waiting and workers[thread_id].is_alive() else None
+        last, ticks = seen.get(thread_id, (None, 0))
+        ticks = ticks + 1 if call is not None and call == last else 0
+        seen[thread_id] = (call, ticks)
+        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
+            continue
+        start = isinstance(game, Starting)
+        restarted = replace(crew, thread_id, game, f"its engine did not answer in {limit} s")
+        if restarted is None:                         # its worker took it first, after an engine error
+            continue
+        print(f"thread {thread_id} ({crew.threads[thread_id]}): its engine has not answered "
+              + ("its start for " if start else "for ") + f"{limit} s; " + ("leaving it" if start else "killing it")
+              + (" and starting the thread again" if restarted else ""), file=sys.stderr, flush=True)
+        if crew.slots.forfeit(workers.pop(thread_id).ident):
+            crew.local.append(local_network(crew.tasks))
+            crew.slots.add(len(crew.local) - 1)
+        game.kill()
+
+
+def run_workers(crew, on_tick=None, on_end=None):
+    """A worker per thread; until all leave or the run stops: watch engines, start replacements, on_tick every
+    TICK_SECONDS; then a join with a deadline, and on_end. The ending is raised here once (an error, or a signal)."""
+    def start_worker(thread_id, replaced=False):
+        thread = threading.Thread(target=worker, args=(crew, thread_id, replaced), daemon=True,
+                                  name=f"worker-{thread_id}-{crew.threads[thread_id]}")
+        thread.start()
+        return thread
+
+    with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
+        ctypes.CDLL(None).mallopt(-8, MALLOC_ARENAS)     # M_ARENA_MAX: 16 threads' arenas fragment, memory creeps
+    SIGNALS.written = False                           # this run's last checkpoint is not
+    workers, seen = {} if SIGNALS.first else {i: start_worker(i) for i in range(len(crew.threads))}, {}   # stopped?
+    try:  # until every worker has left (a worker queues its replacement first) or the run stops
+        while (any(w.is_alive() for w in workers.values()) or crew.replace) and not crew.stop.is_set():
+            while crew.replace:
+                thread_id = crew.replace.popleft()
+                workers[thread_id] = start_worker(thread_id, replaced=True)
+            time.sleep(TICK_SECONDS)
+            if SIGNALS.first:                         # the stop, heard within a tick
+                crew.stop.set()
+            watch_engines(crew, workers, seen)
+            if on_tick:
+                on_tick()
+    finally:
+        crew.stop.set()
+        for _ in range(JOIN_TICKS):                   # a join that still watches the engines, and has a deadline
+            if not any(w.is_alive() for w in workers.values()):
+                break
+            time.sleep(TICK_SECONDS)
+            watch_engines(crew, workers, seen)
+        if left := [w.name for w in workers.values() if w.is_alive()]:
+            crew.errors.append(f"{', '.join(left)} did not stop {JOIN_TICKS * TICK_SECONDS:.0f} s after the run")
+        if on_end:                                    # training's last checkpoint: a signal then changes nothing
+            on_end()
+    if crew.errors:
+        raise Exit(f"error: the {crew.name} stopped: {'; '.join(crew.errors)}", 1)
+    stop_point()
+
+
+def duration(seconds):
+    """Seconds as 1h02m, 3m05s or 42s."""
+    s = int(round(seconds))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
+
+
+# --- One training: its folder, Algorithm 1's globals and threads, status line, checkpoints and files ---------
+class Training:
+    """One training from start to end: actor_learner's `run` (Algorithm 1's globals, and its crew's slots, stop and
+    lock), its status line and files. new() or resume() make one from the command line, learn() runs it."""
+
+    def __init__(self, config, make_env=None, state=None, threads=None, body=actor_learner, lock_file=None,
+                 name="run"):
+        state, tasks, threads = state or {}, config["tasks"], config["thread_tasks"] if threads is None else threads
+        self.config = config                                 # as config.json has it; the checkpoint keeps it too
+        torch.manual_seed(config["seed"])                    # the global shared theta^p, theta_1^d .. theta_k^d
+        self.shared = parameter_groups(MasterSlaveNet({t: TASKS[t]["n_actions"] for t in tasks}))
+        self.optimizers = {network: SharedRMSProp(flat) for network, flat in self.shared.items()}
+        for network, flat in self.shared.items() if state else ():
+            flat.copy_(state["params"][network])
+            if "rmsprop_g" in state:                         # an agent.pt keeps the weights alone
+                self.optimizers[network].g.copy_(state["rmsprop_g"][network])
+        self.counters = {"T": 0, **{t: 0 for t in tasks}, **state.get("counters", {})}
+        self.thresholds = config["thresholds"]
+        self.schedules = config.get("schedules") or schedules(config)   # kept by a resume's --steps
+        self.crew = Crew(name, threads, lambda crew, *args: body(self, *args), make_env or training_games(config),
+                         config["seed"] * 1000 + 1000003 * config["resumes"], tasks,   # new seeds at each resume
+                         min(CORES + ROLLOUT_SLOTS_OVER_CORES, len(threads)), state.get("rng_states"))
+        self.lock, self.stop, self.slots, self.local = self.crew.lock, self.crew.stop, self.crew.slots, self.crew.local
+        self.recent = {t: collections.deque(maxlen=REWARD_WINDOW) for t in tasks}   # the status line's rewards
+        self.bad_updates, self.bad_in_a_row = collections.Counter(), collections.Counter()
+        self.started, self.log, self.lock_file = time.time() - state.get("elapsed", 0.0), None, lock_file   # resumed
+
+    @classmethod
+    def new(cls, args):
+        """A new run: its folder made (or a stopped start's, holding only its lock, taken over), locked, config.json."""
+        config = make_config(args)
+        stop_point()
+        folder = config["run_dir"]
+        if not (os.path.isdir(folder) and set(os.listdir(folder)) <= {LOCK_FILE}):
+            new_path(folder, "--run-dir, or --resume it", "run folder ")
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as error:
+            fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
+        lock = lock_run_folder(folder)
+        engines_ready(args, undo=lambda: (os.remove(lock.name), os.rmdir(folder)))
+        write_whole(os.path.join(folder, CONFIG_FILE), json.dumps(config, indent=2).encode())
+        return cls(config, lock_file=lock)
+
+    @classmethod
+    def resume(cls, args):
+        """--resume: the run from its checkpoint (or config.json: T = 0), its --steps extended -> None if finished."""
+        folder = args.resume
+        if args.task:
+            fail("--task cannot be given with --resume; the run keeps its own task definitions")
+        path, config_path = os.path.join(folder, CHECKPOINT_FILE), os.path.join(folder, CONFIG_FILE)
+        lock = lock_run_folder(folder) if os.path.isfile(path) or os.path.isfile(config_path) else None   # first:
+        state = cls.load(path) if os.path.isfile(path) or not os.path.isfile(config_path) else None   # a busy run
+        config = dict(state["config"]) if state else run_config(folder)                  # is not read half-written
+        restore_tasks(config)                                # (load's did it already: the same definitions)
+        if args.target is not None and args.target != config["target"] or args.subtasks is not None and \
+                parse_tasks(args.target or config["target"], args.subtasks, config["threads"]) != config["subtasks"]:
+            fail(f"{folder} trains {'+'.join(config['tasks'])}; --resume continues it with the same tasks")
+        for option in ("threads", "seed", "lr_perception", "lr_heads", "lr_sample", "map_rewards", "run_dir"):
+            if getattr(args, option) not in (None, False):
+                fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
+        counters = state["counters"] if state else dict.fromkeys(["T", *config["tasks"]], 0)
+        if args.steps is not None:                           # --steps may extend a finished run
+            reached = config.get("schedules") or schedules(config)
+            config.update(steps=args.steps, thresholds=thresholds(config["target"], config["thread_tasks"], args.steps))
+            config["schedules"] = cls.continued(reached, counters, schedules(config))
+        if all(counters[t] >= n for t, n in config["thresholds"].items()):
+            print(f"{folder} has finished at T={counters['T']}; a larger --steps trains it on")
+            return None
+        config["tensorboard"] = config.get("tensorboard", False) or args.tensorboard   # on, once asked for
+        config["resumes"] = config.get("resumes", 0) + (state is not None)            # from T = 0: the same seeds
+        config["run_dir"] = folder
+        stop_point()
+        engines_ready(args)
+        write_whole(config_path, json.dumps(config, indent=2).encode())   # its resumes counted, its --steps
+        return cls(config, state=state, lock_file=lock)
+
+    @staticmethod
+    def continued(reached, counters, ends):
+        """A resume's new --steps: each rate anneals on from the value it has reached to the final rate at its end."""
+        return {name: (anneal(counters["T" if name == "perception" else name], *reached[name]),
+                       counters["T" if name == "perception" else name], end) for name, (_, _, end) in ends.items()}
+
+    def learn(self):
+        """Algorithm 1 on the crew's threads; the status line, timed checkpoints, episodes.csv -> the counters."""
+        rates, config = " ".join(f"eta_{t}={lr:.2e}" for t, lr in self.config["lr_heads"].items()), self.config
+        print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(self.crew.threads))}  eta^p="
+              f"{config['lr_perception']:.2e}  {rates}" + (f"  resumed at T={self.counters['T']}" if config["resumes"]
+                                                           else "") + f"  {compiled_path()}", flush=True)
+        start, kept = dict(self.counters), self.cut_episodes()
+        csv_file = open(os.path.join(self.config["run_dir"], EPISODES_FILE), "a", newline="")
+        writer = csv.DictWriter(csv_file, CSV_FIELDS)
+        if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
+            writer.writeheader()
+        board = live_curves(self, start, kept) if self.config.get("tensorboard") else None
+        self.log, now = (csv_file, writer, board), time.time()
+        self.begun, self.checkpointed = (now, start["T"]), now
+        self.history = collections.deque([self.begun], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
+        try:
+            run_workers(self.crew, self.tick, self.end)
+        finally:                             # the folder free again: a caller's resume in this process may lock it
+            self.lock_file and self.lock_file.close()
+        return dict(self.counters)
+
+    def tick(self):
+        """run_workers' tick: the status line (and curves) when due, the timed checkpoint when due."""
+        now = time.time()
+        if now - self.history[-1][0] >= STATUS_SECONDS:
+            line, point, curves = self.status(self.begun[0], self.history)
+            for tag, value in (curves.items() if self.log[2] else ()):
+                self.log[2]["run"].add_scalar(tag, value, point[1])
+            self.history.append(point)
+            print(line, flush=True)
+        if now - self.checkpointed >= CHECKPOINT_SECONDS:
+            self.checkpointed = now
+            try:
+                self.save()
+            except Exit as error:                     # the run goes on; the next timer tries again
+                print(f"msc_a3c.py: {error.args[0]}", file=sys.stderr, flush=True)
+
+    def end(self):
+        """The last checkpoint, and the closing lines; a signal while it is written comes after the run's end."""
+        heard = SIGNALS.first
+        csv_file, _, board = self.log
+        with self.lock:
+            self.log = None
+        for file in [csv_file, *(board or {}).values()]:
+            file.close()
+        self.save()
+        SIGNALS.first, SIGNALS.written = heard, True
+        if not self.crew.errors:
+            print(self.status(self.begun[0], [self.begun])[0].replace(" steps/s", " steps/s (mean)", 1), flush=True)
+            print(f"checkpoint: {os.path.join(self.config['run_dir'], CHECKPOINT_FILE)}", flush=True)
+
+    def status(self, started, history):
+        """The line and curves; history: (time, T) of past lines: speed since the last, time left from the oldest."""
+        now = time.time()
+        with self.lock:
+            counters = dict(self.counters)
+        T, total = counters["T"], sum(self.thresholds.values())
+        rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
+        window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
+        eta = duration(max(total - T, 0) / window_rate) if window_rate > 0 else "?"
+        rss = "?"
+        with contextlib.suppress(OSError), open("/proc/self/statm") as f:    # resident memory now (Linux only)
+            rss = f"{int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20:.0f}"
+        parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / total, 1):.1f}% {eta} left "
+                 f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={rss}MB"]
+        curves = {"agent steps per s": rate}
+        for name, schedule in self.schedules.items():          # eta^p with T, each eta_i^d with its T_i
+            curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
+        for task in self.config["tasks"]:
+            mean = f"{np.mean(self.recent[task]):.2f}" if self.recent[task] else "-"
+            faults = "".join(f" {name}={counts[task]}" for name, counts in
+                             (("restarts", self.crew.restarts), ("nonfinite", self.bad_updates)) if counts[task])
+            parts.append(f"{task}: T_i={counters[task]} lr={curves[f'learning rate/{task}']:.2e} R={mean}{faults}")
+        return " | ".join(parts), (now, T), curves
 
     def finite_gradient(self, thread_id, task, norm):
         """Whether a gradient may be applied: non-finite ones are counted, and MAX_BAD_UPDATES in a row stop the run."""
@@ -820,7 +1089,7 @@ class Run:
         return False
 
     def log_episode(self, task, thread_id, reward, length, measures):
-        """An episode's row and curves while train holds the log open (never after), its reward in the status line."""
+        """An episode's row and curves while learn holds the log open (never after), its reward in the status line."""
         with self.lock:
             self.recent[task].append(reward)
             if self.log is not None:
@@ -831,218 +1100,72 @@ class Run:
                 csv_file.flush()
                 board_episode(board, task, self.counters[task], dict(reward=reward, length=length, **measures))
 
+    def save(self):
+        """The checkpoint (its layout: here and in load) written whole, TensorBoard flushed; else an Exit."""
+        with self.lock:
+            counters = dict(self.counters)
+        state = {"config": self.config, "counters": counters, "elapsed": time.time() - self.started,
+                 "params": {k: v.clone() for k, v in self.shared.items()},
+                 "rmsprop_g": {k: o.g.clone() for k, o in self.optimizers.items()},
+                 "rng_states": {i: g.get_state() for i, g in list(self.crew.generators.items())}}
+        buffer = io.BytesIO()                 # serialised first: a full disk then fails a plain write, with errno
+        torch.save(state, buffer)
+        for curves in (self.log[2] or {}).values() if self.log else ():
+            curves.flush()
+        path = os.path.join(self.config["run_dir"], CHECKPOINT_FILE)
+        try:
+            write_whole(path, buffer.getbuffer())
+        except OSError as error:
+            raise Exit(f"error: checkpoint not written in {self.config['run_dir']}: {error.strerror}; the last good "
+                       f"one is kept", 1) from None
+        return path
 
-# --- Threads: one runner for training, evaluation and the benchmark, which watches and restarts them ---
-class Starting:
-    """A start as watch_engines sees it: one call unanswered till the game is made; its kill does nothing (worker)."""
-    asked, answered, kill = 1, 0, staticmethod(lambda: None)
+    @staticmethod
+    def load(path):
+        """A checkpoint written by save -> its state, or a one-line error (exit 2) if it is not one."""
+        if not os.path.isfile(path):
+            fail(f"checkpoint not found: {path}")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
+            # weights_only's refusal runs to lines urging weights_only=False, unsafe for a file of unknown origin
+            detail = ("torch cannot read it as tensors and plain data" if "Weights only load" in str(error)
+                      else "torch cannot read it: " + (str(error).strip().splitlines() or [""])[0][:160])
+            fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
+        try:
+            tasks = state["config"]["tasks"]
+            if missing := {"perception", *tasks} - set(state["params"]):
+                raise ValueError(f"it lacks {sorted(missing)}")
+        except Exception as error:  # noqa: BLE001 - any other content is the same user error
+            fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
+        restore_tasks(state["config"])
+        if unknown := set(tasks) - set(TASKS):
+            fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor "
+                 f"defined)")
+        return state
 
-
-def worker(run, thread_id, replaced=False):
-    """Its game and RNG (new seeds if replacing), then run.body; an engine error replaces it, others stop the run."""
-    task = run.threads[thread_id]
-    # An engine that dies in its start-up crashes ViZDoom 1.3.2 (close() reads unmade state; test_msc.py): none is
-    # killed then (Starting); signals go to the main thread, and the engines started here inherit this mask.
-    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-    torch.set_num_threads(1)
-    batch_scheduling()
-    seed = run.seed + thread_id + (7919 * run.restarts[task] if replaced else 0)
-    generator = torch.Generator().manual_seed(seed)
-    if thread_id in run.rng_states and not replaced:   # --resume: the action sampling goes on where it was
-        generator.set_state(run.rng_states[thread_id])
-    run.generators[thread_id] = generator
-    starting = run.games[thread_id] = Starting()
-    game = None
-    try:
-        game = run.make_env(task, seed)
-        with run.lock:
-            if run.games.get(thread_id) is not starting:   # left by watch_engines as stalled, and replaced
-                return
-            run.games[thread_id] = game
-            run.ready += 1
-        run.body(run, thread_id, task, game, generator)
-    except ENGINE_ERRORS as error:                    # the rollout or episode in progress is dropped
-        if replace(run, thread_id, game or starting, f"{type(error).__name__}: {error}"):
-            print(f"thread {thread_id} ({task}): game failed ({type(error).__name__}); restarting it",
-                  file=sys.stderr, flush=True)
-    except BaseException as error:                                    # noqa: BLE001 - reported by main
-        run.errors.append(f"thread {thread_id} ({task}): {type(error).__name__}: {error}")
-        run.stop.set()
-    finally:
-        if game is not None:
-            game.close()
-
-
-def replace(run, thread_id, game, why):
-    """The one restart path: take `game` from its thread once (worker and watchdog may both see it dead); unless the run
-    stops, queue a new worker -> None if taken, else whether queued. MAX_GAME_STARTS failed starts in a row stop it."""
-    with run.lock:
-        if run.games.get(thread_id) is not game:
-            return None
-        run.games[thread_id] = None                   # so the old thread leaves if it ever wakes
-        if run.stop.is_set():                         # stopping: nothing is counted or started
-            return False
-        run.failed_starts[thread_id] = run.failed_starts[thread_id] + 1 if isinstance(game, Starting) else 0
-        if run.failed_starts[thread_id] >= MAX_GAME_STARTS:
-            run.errors.append(f"thread {thread_id} ({run.threads[thread_id]}): {MAX_GAME_STARTS} starts failed: {why}")
-            run.stop.set()
-            return False
-        run.restarts[run.threads[thread_id]] += 1
-        run.replace.append(thread_id)
-        return True
-
-
-def watch_engines(run, workers, seen):
-    """Replace the workers whose engine has left a call unanswered STALL_SECONDS; seen: thread -> (call, ticks)."""
-    # An engine killed holding its message queue's lock leaves its game waiting for good (ViZDoom 1.3.2 raises nothing;
-    # results/robustness.md), as does a start never answered (no deadline there): the thread left, its engine killed
-    # (not a start's: Starting), a new rollout slot in place of any it held.
-    limit = STOP_STALL_SECONDS if run.stop.is_set() else STALL_SECONDS
-    for thread_id, game in list(run.games.items()):
-        waiting = game is not None and game.asked > game.answered and thread_id in workers
-        call = (game, game.asked) if waiting and workers[thread_id].is_alive() else None
-        last, ticks = seen.get(thread_id, (None, 0))
-        ticks = ticks + 1 if call is not None and call == last else 0
-        seen[thread_id] = (call, ticks)
-        if ticks * TICK_SECONDS < limit:              # ticks, not the clock: a Ctrl-Z pause is no stall
-            continue
-        start = isinstance(game, Starting)
-        restarted = replace(run, thread_id, game, f"its engine did not answer in {limit} s")
-        if restarted is None:                         # its worker took it first, after an engine error
-            continue
-        print(f"thread {thread_id} ({run.threads[thread_id]}): its engine has not answered "
-              + ("its start for " if start else "for ") + f"{limit} s; " + ("leaving it" if start else "killing it")
-              + (" and starting the thread again" if restarted else ""), file=sys.stderr, flush=True)
-        if run.slots.forfeit(workers.pop(thread_id).ident):
-            run.local.append(local_network(run.tasks))
-            run.slots.add(len(run.local) - 1)
-        game.kill()
-
-
-def run_workers(run, on_tick=None, on_end=None):
-    """A worker per thread; until all leave or the run stops: watch engines, start replacements, on_tick every
-    TICK_SECONDS; then a join with a deadline, and on_end. The ending is raised here once (an error, or a signal)."""
-    def start_worker(thread_id, replaced=False):
-        thread = threading.Thread(target=worker, args=(run, thread_id, replaced), daemon=True,
-                                  name=f"worker-{thread_id}-{run.threads[thread_id]}")
-        thread.start()
-        return thread
-
-    with contextlib.suppress(OSError, AttributeError):   # not glibc (macOS, musl): nothing to do
-        ctypes.CDLL(None).mallopt(-8, MALLOC_ARENAS)     # M_ARENA_MAX: 16 threads' arenas fragment, memory creeps
-    SIGNALS.written = False                           # this run's last checkpoint is not
-    workers, seen = {} if SIGNALS.first else {i: start_worker(i) for i in range(len(run.threads))}, {}   # stopped?
-    try:  # until every worker has left (a worker queues its replacement first) or the run stops
-        while (any(w.is_alive() for w in workers.values()) or run.replace) and not run.stop.is_set():
-            while run.replace:
-                thread_id = run.replace.popleft()
-                workers[thread_id] = start_worker(thread_id, replaced=True)
-            time.sleep(TICK_SECONDS)
-            if SIGNALS.first:                         # the stop, heard within a tick
-                run.stop.set()
-            watch_engines(run, workers, seen)
-            if on_tick:
-                on_tick()
-    finally:
-        run.stop.set()
-        for _ in range(JOIN_TICKS):                   # a join that still watches the engines, and has a deadline
-            if not any(w.is_alive() for w in workers.values()):
-                break
-            time.sleep(TICK_SECONDS)
-            watch_engines(run, workers, seen)
-        if left := [w.name for w in workers.values() if w.is_alive()]:
-            run.errors.append(f"{', '.join(left)} did not stop {JOIN_TICKS * TICK_SECONDS:.0f} s after the run")
-        if on_end:                                    # training's last checkpoint: a signal then changes nothing
-            on_end()
-    if run.errors:
-        raise Exit(f"error: the {run.kind} stopped: {'; '.join(run.errors)}", 1)
-    if SIGNALS.first and run.kind != "run":
-        raise Exit(None, 128 + SIGNALS.first)
-
-
-def duration(seconds):
-    """Seconds as 1h02m, 3m05s or 42s."""
-    s = int(round(seconds))
-    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
-
-
-def status_line(run, started, history):
-    """The status line and curves; history: (time, T) of past lines: speed since the last, time left from the oldest."""
-    now = time.time()
-    with run.lock:
-        counters = dict(run.counters)
-    T = counters["T"]
-    rate = (T - history[-1][1]) / max(now - history[-1][0], 1e-9)
-    window_rate = (T - history[0][1]) / max(now - history[0][0], 1e-9)
-    eta = duration(max(run.total_steps - T, 0) / window_rate) if window_rate > 0 else "?"
-    rss = "?"
-    with contextlib.suppress(OSError), open("/proc/self/statm") as f:    # resident memory now (Linux only)
-        rss = f"{int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20:.0f}"
-    parts = [f"[{now - started:7.0f}s] T={T} {100 * min(T / run.total_steps, 1):.1f}% {eta} left "
-             f"{rate:.0f} steps/s {rate * FRAME_SKIP:.0f} frames/s rss={rss}MB"]
-    curves = {"agent steps per s": rate}
-    for name, schedule in run.schedules.items():          # eta^p with T, each eta_i^d with its T_i
-        curves[f"learning rate/{name}"] = anneal(counters["T" if name == "perception" else name], *schedule)
-    for task in run.config["tasks"]:
-        mean = f"{np.mean(run.recent[task]):.2f}" if run.recent[task] else "-"
-        faults = "".join(f" {name}={counts[task]}" for name, counts in
-                         (("restarts", run.restarts), ("nonfinite", run.bad_updates)) if counts[task])
-        parts.append(f"{task}: T_i={counters[task]} lr={curves[f'learning rate/{task}']:.2e} R={mean}{faults}")
-    return " | ".join(parts), (now, T), curves
-
-
-def train(config, make_env=None, resume_state=None):
-    """Algorithm 1: run the workers, report, checkpoint on a timer and at the end; return the counters and run."""
-    run = Run("run", make_env or training_games(config), config, resume_state)
-    start = dict(run.counters)                        # the checkpoint's, or zero
-    kept = cut_episodes(run.dir, start)
-    csv_file = open(os.path.join(run.dir, "episodes.csv"), "a", newline="")
-    writer = csv.DictWriter(csv_file, CSV_FIELDS)
-    if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
-        writer.writeheader()
-    board = live_curves(run, start, kept) if config.get("tensorboard") else None
-    run.log = csv_file, writer, board
-    started = time.time()
-    history = collections.deque([(started, start["T"])], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
-    clock = {"checkpoint": started}
-
-    def on_tick():
-        now = time.time()
-        if now - history[-1][0] >= STATUS_SECONDS:
-            line, point, curves = status_line(run, started, history)
-            for tag, value in (curves.items() if board else ()):
-                board["run"].add_scalar(tag, value, point[1])
-            history.append(point)
-            print(line, flush=True)
-        if now - clock["checkpoint"] >= CHECKPOINT_SECONDS:
-            clock["checkpoint"] = now
-            try:
-                save_checkpoint(run)
-            except Exit as error:                     # the run goes on; the next timer tries again
-                print(f"msc_a3c.py: {error.args[0]}", file=sys.stderr, flush=True)
-
-    def on_end():
-        run.stopped = SIGNALS.first                   # a signal during the last checkpoint: the run still finished
-        with run.lock:
-            run.log = None
-        csv_file.close()
-        for curves in (board or {}).values():
-            curves.close()
-        save_checkpoint(run)
-        SIGNALS.written = True
-
-    run_workers(run, on_tick, on_end)
-    print(status_line(run, started, [(started, start["T"])])[0].replace(" steps/s", " steps/s (mean)", 1), flush=True)
-    print(f"checkpoint: {os.path.join(run.dir, 'checkpoint.pt')}", flush=True)
-    return dict(run.counters), run
+    def cut_episodes(self):
+        """episodes.csv cut to the rows with T <= the checkpoint's (later ones the resume plays again) -> rows kept."""
+        path, at_T = os.path.join(self.config["run_dir"], EPISODES_FILE), CSV_FIELDS.index("T")
+        if not os.path.isfile(path):
+            return []
+        with open(path, newline="") as f:
+            lines = f.readlines()
+        keep = 1                                        # the header; a last line cut short by the kill is no row
+        while keep < len(lines) and lines[keep].endswith("\n") and int(lines[keep].split(",")[at_T]) <= \
+                self.counters["T"]:
+            keep += 1
+        if keep < len(lines):
+            write_whole(path, "".join(lines[:keep]).encode())
+        return list(csv.DictReader(lines[:keep]))
 
 
 def live_curves(run, start, kept):
     """--tensorboard's writers (tasks by T_i, the run by T), purged from the checkpoint on, kept episodes rewritten."""
     from torch.utils.tensorboard import SummaryWriter     # optional: only --tensorboard needs it
-    board = {name: SummaryWriter(os.path.join(run.dir, "tensorboard", name), flush_secs=STATUS_SECONDS,
+    board = {name: SummaryWriter(os.path.join(run.config["run_dir"], "tensorboard", name), flush_secs=STATUS_SECONDS,
                                  purge_step=start[counter])
-             for name, counter in [("run", "T")] + [(f"task-{t}", t) for t in run.tasks]}
+             for name, counter in [("run", "T")] + [(f"task-{t}", t) for t in run.config["tasks"]]}
     for row in kept:
         if int(row["T_i"]) == start[row["task"]]:
             values = {k: float(v) for k, v in row.items() if k not in CSV_FIELDS[:5] and v != ""}
@@ -1054,28 +1177,6 @@ def board_episode(board, task, T_i, values):
     """An episode's reward, length and measures on its task's TensorBoard curves at T_i (no board: nothing)."""
     for name, value in (values.items() if board else ()):
         board[f"task-{task}"].add_scalar(name, value, T_i)
-
-
-# --- Checkpoints and the run folder ----------------------------------------
-def save_checkpoint(run):
-    """Model, RMSProp g, counters, RNG states written whole, TensorBoard flushed; else an Exit (the last one kept)."""
-    with run.lock:
-        counters = dict(run.counters)
-    state = {"config": run.config, "counters": counters, "elapsed": time.time() - run.started,
-             "params": {k: v.clone() for k, v in run.shared.items()},
-             "rmsprop_g": {k: o.g.clone() for k, o in run.optimizers.items()},
-             "rng_states": {i: g.get_state() for i, g in list(run.generators.items())}}
-    buffer = io.BytesIO()                 # serialised first: a full disk then fails a plain write, with errno
-    torch.save(state, buffer)
-    for curves in (run.log[2] or {}).values() if run.log else ():
-        curves.flush()
-    path = os.path.join(run.dir, "checkpoint.pt")
-    try:
-        write_whole(path, buffer.getbuffer())
-    except OSError as error:
-        raise Exit(f"error: checkpoint not written in {run.dir}: {error.strerror}; the last good one is kept",
-                   1) from None
-    return path
 
 
 def write_whole(path, data):
@@ -1092,24 +1193,9 @@ def write_whole(path, data):
         raise
 
 
-def cut_episodes(run_dir, counters):
-    """Cut episodes.csv to the rows with T <= the checkpoint's (later ones the resume plays again) -> the rows kept."""
-    path, at_T = os.path.join(run_dir, "episodes.csv"), CSV_FIELDS.index("T")
-    if not os.path.isfile(path):
-        return []
-    with open(path, newline="") as f:
-        lines = f.readlines()
-    keep = 1                                        # the header; a last line cut short by the kill is no row
-    while keep < len(lines) and lines[keep].endswith("\n") and int(lines[keep].split(",")[at_T]) <= counters["T"]:
-        keep += 1
-    if keep < len(lines):
-        write_whole(path, "".join(lines[:keep]).encode())
-    return list(csv.DictReader(lines[:keep]))
-
-
 def lock_run_folder(run_dir):
     """An exclusive lock on the run folder while its handle is open; a second trainer exits 3, before any game."""
-    handle = open(os.path.join(run_dir, "trainer.lock"), "a+")
+    handle = open(os.path.join(run_dir, LOCK_FILE), "a+")
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -1121,61 +1207,56 @@ def lock_run_folder(run_dir):
     return handle
 
 
-def load_checkpoint(path):
-    """A checkpoint written by save_checkpoint, or a one-line error (exit 2) if it is not one."""
-    if not os.path.isfile(path):
-        fail(f"checkpoint not found: {path}")
+def new_path(path, option, name=""):
+    """A file or folder the command makes: refused (exit 2) if it exists, so that nothing a user made is overwritten."""
+    if os.path.exists(path):
+        fail(f"{name}{path} exists; choose another {option}")
+
+
+def engines_ready(args, undo=lambda: None):
+    """Before a command's first engine: the engines' folder made (else undo(), and one line), the cleaner started."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
-        # weights_only's refusal runs to lines urging weights_only=False, unsafe for a file of unknown origin
-        detail = ("torch cannot read it as tensors and plain data" if "Weights only load" in str(error)
-                  else "torch cannot read it: " + (str(error).strip().splitlines() or [""])[0][:160])
-        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {detail})")
-    try:
-        tasks = state["config"]["tasks"]
-        if missing := {"perception", *tasks} - set(state["params"]):
-            raise ValueError(f"it lacks {sorted(missing)}")
-    except Exception as error:  # noqa: BLE001 - any other content is the same user error
-        fail(f"not a readable msc_a3c checkpoint: {path} ({type(error).__name__}: {error})")
-    restore_tasks(state["config"])
-    if unknown := set(tasks) - set(TASKS):
-        fail(f"not a readable msc_a3c checkpoint: {path} (tasks {sorted(unknown)} are neither built in nor defined)")
-    return state
+        os.makedirs(ENGINE_FOLDER, exist_ok=True)
+    except OSError as error:
+        undo()                                    # what the command made just now: bad input leaves nothing
+        fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
+             f"there ({error.strerror}); run from a writable folder")
+    if args.command_line and hasattr(os, "fork") and os.path.isdir("/proc"):
+        start_engine_cleaner()                    # the command line: engines never outlive it
 
 
 # --- 4.5 Evaluation: play a trained agent on its target task ---------------
-def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
-    """The checkpoint's target played `episodes` times, each from its own seed, on `threads` games -> the outcomes."""
+def evaluate(agent, episodes, seed, make_env=None, record=None, threads=1):
+    """A trained agent's target played `episodes` times, each from its own seed, on `threads` games -> the outcomes."""
     # record: a list receiving (screen, episode, step, reward so far, measures) of every screen seen (one game).
-    task = state["config"]["target"]
+    task = agent.config["target"]
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
-        flat.copy_(state["params"][name])
-    run = Run("evaluation", make_env or DoomTask, threads=[task] * threads, body=play_episodes, seed=seed,
-              net=local.net, episodes=episodes, record=record)
-    run_workers(run)
+        flat.copy_(agent.shared[name])
+    run = types.SimpleNamespace(net=local.net, queue=collections.deque(range(episodes)), claims={},
+                                results=[None] * episodes, record=record)   # episodes to play, in play (by thread)
+    run_workers(Crew("evaluation", [task] * threads, functools.partial(play_episodes, run), make_env or DoomTask, seed))
     return run.results
 
 
-def play_episodes(run, thread_id, task, game, generator):
+def play_episodes(run, crew, thread_id, task, game, generator):
     """--eval's loop: the next episode (or one a replaced thread left unfinished) from its own seed, to run.results."""
     torch.set_grad_enabled(False)                     # in this thread only: acting needs no gradients
     frames = np.empty((1, FRAME_STACK, HEIGHT, WIDTH), dtype=np.uint8)
-    while not run.stop.is_set():
-        with run.lock:
+    while not crew.stop.is_set():
+        with crew.lock:
             if thread_id not in run.claims:
                 if not run.queue:
                     return
                 run.claims[thread_id] = run.queue.popleft()
             episode = run.claims[thread_id]
-        own_seed = int(np.random.SeedSequence([run.seed, episode]).generate_state(1)[0])  # game and sampling
+        own_seed = int(np.random.SeedSequence([crew.seed, episode]).generate_state(1)[0])  # game and sampling
         frames[0] = game.reset(own_seed)
         generator.manual_seed(own_seed)
         state, total, length, done = zero_state(), 0.0, 0, False
         if run.record is not None:                    # an episode played again is recorded once
             run.record[:] = [r for r in run.record if r[1] != episode + 1]
-        while not done and not run.stop.is_set():
+        while not done and not crew.stop.is_set():
             if run.record is not None and len(run.record) < RECORD_MAX_STEPS:
                 run.record.append((game.screen, episode + 1, length, total, game.measures()))
             action, state = run.net.act(torch.from_numpy(frames), state, task, generator)
@@ -1194,28 +1275,26 @@ def episodes_path(out):
     return (out[:-4] if out.endswith(".csv") else out) + ".episodes.csv"
 
 
-def evaluation_checkpoints(paths, out):
-    """--eval's checkpoints, loaded and checked before any game starts: one target, and `out` not yet made."""
-    states = [load_checkpoint(p) for p in paths]
-    targets = {s["config"]["target"] for s in states}
-    if len(targets) > 1:
+def evaluation_table(args):
+    """--eval, Table 1: a row per checkpoint (mean, std of reward, length, Frag, Items), one per episode beside."""
+    out, paths, episodes, record = args.out or "evaluation.csv", args.eval, args.episodes, args.record
+    states = [Training.load(path) for path in paths]
+    if len(targets := {state["config"]["target"] for state in states}) > 1:
         fail(f"--eval checkpoints play different targets ({', '.join(sorted(targets))}); give one target's")
-    for path in (out, episodes_path(out)):
-        if os.path.exists(path):
-            fail(f"{path} exists; choose another --out for the evaluation table")
-    return states
-
-
-def evaluation_table(paths, states, episodes, seed, out, record=None, threads=1):
-    """Table 1: a row per checkpoint (mean, std of reward, length, Frag, Items) in `out`, a row per episode beside."""
-    task = states[0]["config"]["target"]
+    for path in (out, episodes_path(out)):          # all checked before any game starts
+        new_path(path, "--out for the evaluation table")
+    stop_point()
+    engines_ready(args)
+    agents = [Training(state["config"], state=state, threads=[]) for state in states]
+    seed = 1 if args.seed is None else args.seed
+    task = agents[0].config["target"]
     measures = ["reward", "length", *sorted(TASKS[task]["measures"], key=("kills", "items", "medkits", "health").index)]
     rows, played, screens = [], [], None if record is None else []
-    games = 1 if record is not None else min(threads, episodes)   # --record: one game, its episodes in order
-    for path, state in zip(paths, states):
-        results = evaluate(state, episodes, seed, record=screens, threads=games)
-        row = {"checkpoint": path, "target": task, "subtasks": "+".join(state["config"]["subtasks"]) or "none",
-               "steps": state["counters"]["T"], "episodes": episodes}
+    games = 1 if record is not None else min(args.threads or CORES, episodes)   # --record: one game, in order
+    for path, agent in zip(paths, agents):
+        results = evaluate(agent, episodes, seed, record=screens, threads=games)
+        row = {"checkpoint": path, "target": task, "subtasks": "+".join(agent.config["subtasks"]) or "none",
+               "steps": agent.counters["T"], "episodes": episodes}
         played += [{"checkpoint": path, "episode": r["episode"], "seed": r["seed"], **{m: r[m] for m in measures}}
                    for r in results]
         for m in measures:
@@ -1277,19 +1356,19 @@ def seed_band(curves, smooth, points):
 def run_config(run_dir):
     """A run folder's config.json, or one line (exit 2) if it cannot be read or is not a run's."""
     try:
-        with open(os.path.join(run_dir, "config.json")) as f:
+        with open(os.path.join(run_dir, CONFIG_FILE)) as f:
             config = json.load(f)
         missing = sorted({"target", "subtasks", "tasks", "seed"} - set(config))
     except (OSError, ValueError, TypeError) as error:   # json's errors are ValueErrors; TypeError: not an object
-        fail(f"{run_dir}/config.json cannot be read ({type(error).__name__}: {error})")
+        fail(f"{run_dir}/{CONFIG_FILE} cannot be read ({type(error).__name__}: {error})")
     if missing:
-        fail(f"{run_dir}/config.json is not a run's config: it lacks {', '.join(missing)}")
+        fail(f"{run_dir}/{CONFIG_FILE} is not a run's config: it lacks {', '.join(missing)}")
     return config
 
 
 def episode_rows(run_dir):
     """A run folder's episodes: episodes.csv.gz (a finished run), then episodes.csv (what a later resume wrote)."""
-    path, rows = os.path.join(run_dir, "episodes.csv"), []
+    path, rows = os.path.join(run_dir, EPISODES_FILE), []
     if not os.path.isfile(path) and not os.path.isfile(path + ".gz"):
         fail(f"{path} not found (nor {path}.gz); give run folders")
     try:
@@ -1317,8 +1396,7 @@ def plot_runs(run_dirs, out, smooth=PLOT_SMOOTH, points=PLOT_POINTS, tasks=None)
                 groups.setdefault(task, {}).setdefault(name, []).append((config["seed"], np.array(episodes)))
     if not groups:
         fail("no finished episodes in those runs to plot")
-    if os.path.exists(out):
-        fail(f"{out} exists; choose another --out for the plot")
+    new_path(out, "--out for the plot")
     os.environ["MPLBACKEND"] = "Agg"                    # files only, no screen
     import matplotlib.pyplot as plt                     # optional: only --plot needs it (parse_args checked it)
     cols = min(2, len(groups))
@@ -1374,27 +1452,28 @@ def play(run, thread_id, task, game, generator, policy):
             frames[0], state = game.reset(), zero_state()
 
 
-def benchmark(config, seconds, make_env=None):
-    """Agent steps/s of the games alone, with the policy acting, training on one thread and on all; the scaling."""
-    results = {}
+def benchmark(args):
+    """--benchmark: agent steps/s of the games alone, with the policy acting, training on one thread and on all."""
+    config, seconds, results = make_config(args), args.benchmark, {}
+    stop_point()
+    engines_ready(args)
     print(compiled_path(), flush=True)
     phases = [("env", functools.partial(play, policy=False), config["thread_tasks"]),
               ("act", functools.partial(play, policy=True), config["thread_tasks"]),
               ("train1", actor_learner, config["thread_tasks"][:1]), ("train", actor_learner, config["thread_tasks"])]
+    endless = dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]})   # no folder, no thresholds reached
     for name, loop, threads in phases:
-        endless = dict(config, thresholds={t: 10 ** 12 for t in config["tasks"]})
-        run = Run("benchmark", make_env or training_games(config), endless, threads=threads, body=loop)
-        window = {}
+        run, window = Training(endless, threads=threads, body=loop, name="benchmark"), {}
 
         def on_tick():
-            if "start" not in window and run.ready >= len(threads):
+            if "start" not in window and run.crew.ready >= len(threads):
                 time.sleep(1.0)                          # let every game settle before measuring
                 window.update(start=time.time(), T=run.counters["T"])
             elif "start" in window and time.time() - window["start"] >= seconds:
                 window.update(end=time.time(), T_end=run.counters["T"])
                 run.stop.set()
 
-        run_workers(run, on_tick)
+        run_workers(run.crew, on_tick)
         results[name] = (window["T_end"] - window["T"]) / (window["end"] - window["start"])
         print(f"{name:7s} {len(threads):3d} threads: {results[name]:7.0f} agent steps/s "
               f"{results[name] * FRAME_SKIP:8.0f} frames/s", flush=True)
@@ -1402,7 +1481,6 @@ def benchmark(config, seconds, make_env=None):
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"scaling: train / (train1 x {CORES} cores) = {scaling:.2f}; peak memory {peak:.0f} MB")
     print("benchmark:", *(f"{k}={v:.0f}" for k, v in results.items()), f"steps/s scaling={scaling:.2f}", flush=True)
-    return results, scaling
 
 
 # --- Command line ----------------------------------------------------------
@@ -1425,6 +1503,7 @@ non_negative_float = number(float, lambda v: v >= 0 and math.isfinite(v), "a num
 def parse_args(argv):
     parser = argparse.ArgumentParser(description="Master-Slave Curriculum A3C on ViZDoom.")
     parser.error = fail   # one line and exit status 2, for every bad argument
+    parser.set_defaults(command_line=False)   # main's: its own process, which starts an engine cleaner
     parser.add_argument("--target", help=f"master task: {', '.join(TASKS)} or a --task (default battle)")
     parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
     parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE][:pickups=REWARD]",
@@ -1447,8 +1526,9 @@ def parse_args(argv):
     parser.add_argument("--tensorboard", action="store_true", help="also write the run's curves to RUN/tensorboard/")
     parser.add_argument("--benchmark", type=positive_float, metavar="SECONDS", help="agent steps/s: env, act, train")
     args = parser.parse_args(argv)
-    if sum(x is not None for x in (args.eval, args.plot, args.benchmark, args.resume)) > 1:
-        fail("--eval, --plot, --benchmark and --resume are separate commands; give one")
+    if sum(getattr(args, name, None) is not None for name in COMMANDS) > 1:
+        fail(", ".join(f"--{name}" for name in list(COMMANDS)[:-2]) + f" and --{list(COMMANDS)[-2]} are separate "
+             f"commands; give one")
     if args.task and (args.eval or args.plot):
         fail("--task defines a task to train; --eval and --plot take the runs' own definitions")
     if "" in (args.run_dir, args.resume, args.out, args.record):
@@ -1460,8 +1540,7 @@ def parse_args(argv):
             fail("--record goes with --eval of one checkpoint")
         if not args.record.lower().endswith(".webp"):
             fail(f"--record writes an animated WebP; name it FILE.webp, not {args.record!r}")
-        if os.path.exists(args.record):
-            fail(f"{args.record} exists; choose another --record file")
+        new_path(args.record, "--record file")
         if not os.access(os.path.dirname(os.path.abspath(args.record)), os.W_OK):
             fail(f"--record {args.record}: its folder is not a folder this process can write in")
         if not optional("PIL.features", "--record", "pillow").check("webp"):
@@ -1470,6 +1549,8 @@ def parse_args(argv):
         fail("--tensorboard goes with a training run or --resume")
     if args.tensorboard:
         optional("torch.utils.tensorboard", "--tensorboard", "tensorboard")
+    if args.plot and not args.out:
+        fail("--plot needs --out FILE.png")
     if args.plot:
         optional("matplotlib", "--plot", "matplotlib")
     return args
@@ -1572,115 +1653,36 @@ def make_config(args):
                 task_defs={t: d for t, d in definitions.items() if t in tasks})
 
 
-def continued(reached, counters, ends):
-    """A resume's new --steps: each rate anneals on from the value it has reached to the final rate at its new end."""
-    schedule = {}
-    for name, (_, _, end) in ends.items():
-        counter = counters["T" if name == "perception" else name]
-        schedule[name] = (anneal(counter, *reached[name]), counter, end)
-    return schedule
+def resume(args):
+    """--resume: the run continued from its checkpoint, unless it has finished."""
+    if training := Training.resume(args):
+        training.learn()
 
 
-def resume_config(args):
-    """The run's config from its checkpoint, or from config.json (none yet: from T = 0), checked -> config, state."""
-    if args.task:
-        fail("--task cannot be given with --resume; the run keeps its own task definitions")
-    path = os.path.join(args.resume, "checkpoint.pt")
-    if os.path.isfile(path) or not os.path.isfile(os.path.join(args.resume, "config.json")):
-        state = load_checkpoint(path)
-        config = dict(state["config"])
-    else:
-        state, config = None, run_config(args.resume)
-        restore_tasks(config)
-    if args.target is not None and args.target != config["target"] or args.subtasks is not None and \
-            parse_tasks(args.target or config["target"], args.subtasks, config["threads"]) != config["subtasks"]:
-        fail(f"{args.resume} trains {'+'.join(config['tasks'])}; --resume continues it with the same tasks")
-    for option in ("threads", "seed", "lr_perception", "lr_heads", "lr_sample", "map_rewards", "run_dir"):
-        if getattr(args, option) not in (None, False):
-            fail(f"--{option.replace('_', '-')} cannot change on --resume; the run keeps its own")
-    if args.steps is not None:                               # --steps may extend a finished run
-        reached = config.get("schedules") or schedules(config)
-        config.update(steps=args.steps, thresholds=thresholds(config["target"], config["thread_tasks"], args.steps))
-        counters = state["counters"] if state else dict.fromkeys(["T", *config["tasks"]], 0)
-        config["schedules"] = continued(reached, counters, schedules(config))
-    config["tensorboard"] = config.get("tensorboard", False) or args.tensorboard   # on, once asked for
-    config["resumes"] = config.get("resumes", 0) + (state is not None)            # from T = 0: the same seeds
-    config["run_dir"] = args.resume
-    return config, state
+# One function a command, taking the parsed arguments; a new mode is an argument of parse_args and an entry here.
+COMMANDS = {"plot": lambda args: plot_runs(args.plot, args.out), "eval": evaluation_table, "benchmark": benchmark,
+            "resume": resume, "train": lambda args: Training.new(args).learn()}
 
 
 def main(argv=None):
-    """The command line: every way a command ends is said here once, 0 or an Exit's status with its one line."""
+    """The command line: its one command run; every way it ends is said here once, 0 or an Exit's status and line."""
     SIGNALS.first, SIGNALS.at, SIGNALS.written = None, 0.0, False   # each command hears its own stop
     if argv is None:                          # the command line; a caller's own handlers are left alone
         for s in STOP_SIGNALS:
             signal.signal(s, on_signal)
     try:
-        status = command(parse_args(sys.argv[1:] if argv is None else argv), argv is None)
-        return 128 + SIGNALS.first if SIGNALS.first and not SIGNALS.written else status   # a stop in --plot, say
-    except Exit as stop:
-        if stop.args[0]:
-            print(f"msc_a3c.py: {stop.args[0]}", file=sys.stderr, flush=True)
-        return stop.args[1]
+        args = parse_args(sys.argv[1:] if argv is None else argv)
+        args.command_line = argv is None
+        COMMANDS[next((name for name in COMMANDS if getattr(args, name, None) is not None), "train")](args)
+        stop_point()                          # a stop no phase looked for (in --plot, say)
+        return 0
+    except Exit as error:                     # its args alone kept: no traceback holds a run folder's lock
+        line, status = error.args
     except OSError as error:                  # a file that no check foresaw (a folder named config.json): which
-        print(f"msc_a3c.py: error: {error}", file=sys.stderr, flush=True)
-        return 1
-
-
-def command(args, command_line):
-    """The arguments' one command: every input checked before the engines' folder is made, stop_point between phases."""
-    if args.plot:
-        if not args.out:
-            fail("--plot needs --out FILE.png")
-        plot_runs(args.plot, args.out)
-        return 0
-    eval_out, lock = args.out or "evaluation.csv", None
-    if args.eval:
-        states = evaluation_checkpoints(args.eval, eval_out)
-    elif args.resume:                         # locked first: a busy run is not read half-written
-        run_files = [os.path.join(args.resume, name) for name in ("checkpoint.pt", "config.json")]
-        lock = lock_run_folder(args.resume) if any(map(os.path.isfile, run_files)) else None
-        config, state = resume_config(args)
-        if state and all(state["counters"][t] >= n for t, n in config["thresholds"].items()):
-            print(f"{args.resume} has finished at T={state['counters']['T']}; a larger --steps trains it on")
-            return 0
-    else:
-        config, state = make_config(args), None
-    stop_point()
-    if not (args.eval or args.benchmark or args.resume):   # a folder holding only a lock (stopped as it was made)
-        folder = config["run_dir"]                          # is taken over
-        if os.path.exists(folder) and not (os.path.isdir(folder) and set(os.listdir(folder)) <= {"trainer.lock"}):
-            fail(f"run folder {folder} exists; choose another --run-dir, or --resume it")
-        try:
-            os.makedirs(folder, exist_ok=True)
-        except OSError as error:
-            fail(f"run folder {folder} cannot be made ({error.strerror}); choose another --run-dir")
-        lock = lock_run_folder(folder)
-    try:
-        os.makedirs(ENGINE_FOLDER, exist_ok=True)
-    except OSError as error:
-        if lock is not None and not args.resume:  # made just now, holding only the lock: bad input leaves nothing
-            os.remove(lock.name)
-            os.rmdir(config["run_dir"])
-        fail(f"ViZDoom keeps its files in ./{ENGINE_FOLDER}/ of the working folder, and it cannot be made "
-             f"there ({error.strerror}); run from a writable folder")
-    if not (args.eval or args.benchmark):     # at once: a stop from here on leaves a folder that --resume continues
-        write_whole(os.path.join(config["run_dir"], "config.json"), json.dumps(config, indent=2).encode())
-    if command_line and hasattr(os, "fork") and os.path.isdir("/proc"):
-        start_engine_cleaner()                     # the command line: engines never outlive it
-    if args.eval:
-        evaluation_table(args.eval, states, args.episodes, 1 if args.seed is None else args.seed,
-                         eval_out, args.record, args.threads or CORES)
-        return 0
-    if args.benchmark:
-        benchmark(config, args.benchmark)
-        return 0
-    print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  eta^p="
-          f"{config['lr_perception']:.2e}  " + " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
-          + (f"  resumed at T={state['counters']['T']}" if state else "") + f"  {compiled_path()}", flush=True)
-    _, run = train(config, resume_state=state)
-    return 128 + run.stopped if run.stopped else 0
-
+        line, status = f"error: {error}", 1
+    if line:
+        print(f"msc_a3c.py: {line}", file=sys.stderr, flush=True)
+    return status
 
 if __name__ == "__main__":
     status = main()

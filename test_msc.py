@@ -104,6 +104,24 @@ class CueEnv:
         pass
 
 
+def train(config, make_env=None, state=None):
+    """A training of config (from a checkpoint's state) to its end, or its stop by a signal (which main turns into
+    128 + n) -> its counters, and the training."""
+    run = msc.Training(config, make_env, state)
+    try:
+        return run.learn(), run
+    except msc.Exit as stop:
+        if stop.args[0] is not None:              # an error: the test's to see
+            raise
+        return dict(run.counters), run
+
+
+def agent(path):
+    """A checkpoint as --eval plays it."""
+    state = msc.Training.load(path)
+    return msc.Training(state["config"], state=state, threads=[])
+
+
 def tiny_config(tmp_path, *extra, name="run"):
     args = msc.parse_args(["--target", "c", "--subtasks", "s", "--threads", "4", "--steps", "200",
                            "--run-dir", str(tmp_path / name), "--lr-perception", "5e-3", "--lr-heads", "5e-3",
@@ -406,7 +424,7 @@ def test_without_torchscript_the_plain_module_trains(tmp_path, monkeypatch):
         assert msc.compiled(msc.pool_screen) is msc.pool_screen
         assert msc.compiled_path().startswith("acting: eager")
         config = tiny_config(tmp_path, "--steps", "500")
-        counters, run = msc.train(config, make_env=CueEnv)
+        counters, run = train(config, make_env=CueEnv)
         assert all(type(local.net) is msc.MasterSlaveNet for local in run.local) and counters["s"] > 500
     finally:
         monkeypatch.undo()
@@ -544,7 +562,7 @@ def one_rollout_run(tmp_path):
     run leaves it, not zero; every slot's theta' stale, so that a rollout must synchronise it."""
     config = tiny_config(tmp_path, "--lr-perception", "2e-3", "--lr-heads", "5e-3")
     config["thresholds"] = {"c": 5000, "s": 3000}
-    run = msc.Run("run", None, config)
+    run = msc.Training(config)
     run.counters.update(T=1500, c=1200, s=300)
     torch.manual_seed(7)
     for opt in run.optimizers.values():
@@ -667,11 +685,11 @@ def perception_pieces(pieces):
 # ---------------------------------------------------------------------------
 def test_master_slave_run_learns_the_cue_task(tmp_path):
     config = tiny_config(tmp_path, "--steps", "2000")
-    counters, _ = msc.train(config, make_env=CueEnv)
+    counters, _ = train(config, make_env=CueEnv)
     assert counters["c"] > 2000 and counters["s"] > 2000
     assert counters["T"] == counters["c"] + counters["s"]
-    state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
-    rewards = [r["reward"] * 0.01 for r in msc.evaluate(state, 50, seed=123, make_env=CueEnv)]
+    rewards = [r["reward"] * 0.01 for r in msc.evaluate(agent(os.path.join(config["run_dir"], "checkpoint.pt")), 50,
+                                                         seed=123, make_env=CueEnv)]
     random_policy = CueEnv.LENGTH / 3
     assert np.mean(rewards) > 2 * random_policy, np.mean(rewards)
 
@@ -707,7 +725,7 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
     monkeypatch.setattr(msc, "CORES", 1)                          # 1 + 1 = 2 slots for 8 threads
     monkeypatch.setattr(msc, "ROLLOUT_SLOTS_OVER_CORES", 1)
     config = tiny_config(tmp_path, "--threads", "8", "--steps", "1000")
-    counters, run = msc.train(config, make_env=CueEnv)
+    counters, run = train(config, make_env=CueEnv)
     assert sorted(run.slots.free) == [0, 1] and counters["c"] > 1000 and counters["s"] > 1000
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         per_thread = np.bincount([int(row["thread"]) for row in csv.DictReader(f)], minlength=8)
@@ -726,9 +744,12 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
                     os.kill(os.getpid(), signal.SIGINT)
             return super().step(action)
 
-    counters, run = msc.train(config, make_env=CtrlC)
-    assert msc.SIGNALS.first == signal.SIGINT and time.time() - sent[0] < 10
-    assert msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))["counters"]["T"] == counters["T"]
+    run = msc.Training(config, CtrlC)
+    with pytest.raises(msc.Exit) as stop:                # the status main returns: 128 + SIGINT
+        run.learn()
+    counters = run.counters
+    assert stop.value.args == (None, 130) and msc.SIGNALS.first == signal.SIGINT and time.time() - sent[0] < 10
+    assert msc.Training.load(os.path.join(config["run_dir"], "checkpoint.pt"))["counters"]["T"] == counters["T"]
 
 
 # ---------------------------------------------------------------------------
@@ -738,7 +759,7 @@ def test_more_threads_than_rollout_slots_take_turns_and_stop_on_ctrl_c(tmp_path,
 def small_run(tmp_path_factory):
     """A tiny trained run (c with s, CueEnv), shared by the tests that only read it: its folder."""
     config = tiny_config(tmp_path_factory.mktemp("small"))
-    msc.train(config, make_env=CueEnv)
+    train(config, make_env=CueEnv)
     return config["run_dir"]
 
 
@@ -979,12 +1000,12 @@ def test_a_run_that_fails_or_an_evaluation_that_fails_exits_1_with_one_line(tmp_
 # ---------------------------------------------------------------------------
 def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monkeypatch):
     config = tiny_config(tmp_path, "--steps", "100000")
-    start = msc.Run("run", CueEnv, config).shared                    # the initial weights of the run
+    start = msc.Training(config, CueEnv).shared                    # the initial weights of the run
     real_loss = msc.a3c_loss
     monkeypatch.setattr(msc, "a3c_loss", lambda *args, **kw: real_loss(*args, **kw) * float("nan"))
     with pytest.raises(msc.Exit, match="non-finite gradients in a row"):
-        msc.train(config, make_env=CueEnv)
-    state = msc.load_checkpoint(os.path.join(config["run_dir"], "checkpoint.pt"))
+        train(config, make_env=CueEnv)
+    state = msc.Training.load(os.path.join(config["run_dir"], "checkpoint.pt"))
     for name, flat in start.items():                              # nothing was applied
         assert torch.equal(state["params"][name], flat)
     assert state["counters"]["T"] > 0
@@ -992,7 +1013,7 @@ def test_non_finite_gradients_are_never_applied_and_stop_the_run(tmp_path, monke
 
 def test_twenty_non_finite_gradients_in_a_row_in_one_thread_stop_the_run_and_a_finite_one_starts_the_count_again(
         tmp_path):
-    run, nan, inf = msc.Run("run", CueEnv, tiny_config(tmp_path)), float("nan"), float("inf")
+    run, nan, inf = msc.Training(tiny_config(tmp_path), CueEnv), float("nan"), float("inf")
     assert msc.MAX_BAD_UPDATES == 20
     assert not any(run.finite_gradient(0, "c", nan) for _ in range(19))
     assert run.finite_gradient(0, "c", 3.5)                       # finite: applied, and thread 0 counts from 0
@@ -1014,7 +1035,7 @@ def test_a_game_that_never_starts_ends_the_run_with_a_checkpoint(tmp_path):
         return CueEnv(task, seed)
 
     with pytest.raises(msc.Exit, match=r"\(s\): 5 starts failed: ViZDoomUnexpectedExitException"):
-        msc.train(config, make_env=broken_engine)
+        train(config, make_env=broken_engine)
     # the s thread that gave up tried five times; the other s thread stopped trying when the run stopped
     s_threads = sorted(n for name, n in starts.items() if name.endswith("-s"))
     assert len(s_threads) == 2 and s_threads[-1] == msc.MAX_GAME_STARTS and s_threads[0] >= 1, starts
@@ -1038,11 +1059,11 @@ def test_a_game_whose_start_never_returns_is_left_and_replaced_up_to_max_game_st
         return CueEnv(task, seed)
     try:
         if case == "once":
-            counters, run = msc.train(config, make_env=engine)
-            assert run.restarts == {"s": 1} and made.count("s") == 3 and min(counters.values()) > 300, counters
+            counters, run = train(config, make_env=engine)
+            assert run.crew.restarts == {"s": 1} and made.count("s") == 3 and min(counters.values()) > 300, counters
         else:
             with pytest.raises(msc.Exit, match=r"\(s\): 5 starts failed: its engine did not answer"):
-                msc.train(config, make_env=engine)
+                train(config, make_env=engine)
             assert time.time() - first[0] < 5 * (1 + 1) + 5 and made.count("s") >= 5   # from the first start
         assert os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
     finally:
@@ -1069,7 +1090,7 @@ def test_a_thread_that_never_leaves_a_stopped_run_is_named_and_the_run_still_end
     try:
         started = time.time()
         with pytest.raises(msc.Exit, match=r"worker-\d-s did not stop 2 s after the run"):
-            msc.train(config, make_env=Hangs)
+            train(config, make_env=Hangs)
         assert time.time() - started < 20 and os.path.isfile(os.path.join(config["run_dir"], "checkpoint.pt"))
     finally:
         never.set()
@@ -1113,15 +1134,15 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
     unstick = threading.Timer(120, woken.set)                    # without a watchdog: fail, not hang
     unstick.start()
     started = time.time()
-    counters, run = msc.train(config, make_env=StallingEnv)
+    counters, run = train(config, make_env=StallingEnv)
     unstick.cancel()
     stalled = games[[g.task for g in games].index("s")]
     assert stalled.killed and len(run.local) == 2                 # a new slot for the one it holds
     if case == "run stopping":
         assert msc.SIGNALS.first == signal.SIGINT and time.time() - started < 30            # not STALL_SECONDS
-        assert not run.restarts and [g.task for g in games].count("s") == 2
+        assert not run.crew.restarts and [g.task for g in games].count("s") == 2
     else:
-        assert run.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
+        assert run.crew.restarts == {"s": 1} and [g.task for g in games].count("s") == 3   # one s thread again
         assert counters["c"] > 500 and counters["s"] > 500
     assert stalled.thread.is_alive() == (case != "wakes when killed")   # one that never wakes is left
     woken.set()
@@ -1130,24 +1151,25 @@ def test_a_game_whose_engine_stops_answering_is_replaced_and_the_run_goes_on(tmp
     assert not stalled.thread.is_alive() and run.slots.free == [1] and not run.slots.waiting
 
 
-def test_resume_continues_model_counters_and_log(tmp_path):
+def test_resume_continues_model_counters_and_log(tmp_path, monkeypatch):
+    monkeypatch.setattr(msc, "training_games", lambda config: CueEnv)
     config = tiny_config(tmp_path, "--steps", "200")
-    first, _ = msc.train(config, make_env=CueEnv)
+    first, _ = train(config, make_env=CueEnv)
     path = os.path.join(config["run_dir"], "checkpoint.pt")
-    saved = msc.load_checkpoint(path)
+    saved = msc.Training.load(path)
     rows_before = len(open(os.path.join(config["run_dir"], "episodes.csv")).readlines())
     # the layout d83bcae and earlier commits wrote, which every checkpoint still has: flat vectors by network
     assert set(saved) == {"config", "counters", "elapsed", "params", "rmsprop_g", "rng_states"}
     assert set(saved["params"]) == set(saved["rmsprop_g"]) == {"perception", "c", "s"} and "schedules" not in saved["config"]
     args = msc.parse_args(["--resume", config["run_dir"], "--steps", "400"])
-    resumed, state = msc.resume_config(args)
+    run = msc.Training.resume(args)
+    resumed = run.config
     assert resumed["resumes"] == 1 and resumed["lr_heads"] == config["lr_heads"]
-    run = msc.Run("run", CueEnv, resumed, state)
     for name in run.shared:                                       # model and RMSProp statistics restored
         assert torch.equal(run.shared[name], saved["params"][name])
         assert torch.equal(run.optimizers[name].g, saved["rmsprop_g"][name])
     assert run.counters == saved["counters"] == first
-    second, _ = msc.train(resumed, make_env=CueEnv, resume_state=state)
+    second = run.learn()
     assert second["c"] > 400 and second["s"] > 400 and second["T"] > first["T"]
     with open(os.path.join(config["run_dir"], "episodes.csv")) as f:
         lines = f.readlines()
@@ -1155,7 +1177,7 @@ def test_resume_continues_model_counters_and_log(tmp_path):
     assert len(lines) > rows_before
     times = [float(l.split(",")[0]) for l in lines[1:]]
     assert min(times[rows_before - 1:]) >= max(times[:rows_before - 1])   # wall time goes on across the resume
-    assert msc.load_checkpoint(path)["elapsed"] >= saved["elapsed"]
+    assert msc.Training.load(path)["elapsed"] >= saved["elapsed"]
     # --steps 400 goes on from the rates reached (1e-4: every threshold passed), not from 5e-3 again
     for name, counter, end in (("perception", first["T"], 800), ("c", first["c"], 400), ("s", first["s"], 400)):
         rate, start, new_end = resumed["schedules"][name]
@@ -1166,14 +1188,14 @@ def test_resume_continues_model_counters_and_log(tmp_path):
 def test_resume_with_more_steps_anneals_on_from_the_rate_reached():
     reached = {"perception": (1e-3, 0, 2000), "c": (1e-2, 0, 1000)}
     ends = {"perception": (1e-3, 0, 4000), "c": (1e-2, 0, 2000)}       # --steps doubled
-    schedule = msc.continued(reached, {"T": 500, "c": 250}, ends)
+    schedule = msc.Training.continued(reached, {"T": 500, "c": 250}, ends)
     # a quarter of the way: 1e-3 - 0.25 * 9e-4 = 7.75e-4 at T = 500; 1e-2 - 0.25 * 9.9e-3 = 7.525e-3 at T_c = 250
     assert schedule["perception"] == pytest.approx((7.75e-4, 500, 4000))
     assert schedule["c"] == pytest.approx((7.525e-3, 250, 2000))
     assert msc.anneal(2250, *schedule["perception"]) == pytest.approx(4.375e-4)   # halfway from 500 to 4000
     assert msc.anneal(2000, *schedule["c"]) == pytest.approx(1e-4)
     # a finished run extended: it stays at the final rate (the old rule jumped back to about 5.5e-4 here)
-    assert msc.continued(reached, {"T": 2000, "c": 1000}, ends)["perception"] == pytest.approx((1e-4, 2000, 4000))
+    assert msc.Training.continued(reached, {"T": 2000, "c": 1000}, ends)["perception"] == pytest.approx((1e-4, 2000, 4000))
 
 
 class OneStepEnv:
@@ -1210,12 +1232,12 @@ def test_plain_resume_after_ctrl_c_goes_on_as_if_never_stopped(tmp_path, monkeyp
     straight, stopped = [], []
     config = msc.make_config(msc.parse_args(args + ["--run-dir", str(tmp_path / "straight")]))
     os.makedirs(config["run_dir"])
-    msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, straight))
+    train(config, make_env=lambda task, seed: OneStepEnv(task, seed, straight))
     config = msc.make_config(msc.parse_args(args + ["--run-dir", str(tmp_path / "stopped")]))
     os.makedirs(config["run_dir"])
     with open(os.path.join(config["run_dir"], "config.json"), "w") as f:
         json.dump(config, f)
-    counters, run = msc.train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=80))
+    counters, run = train(config, make_env=lambda task, seed: OneStepEnv(task, seed, stopped, interrupt_at=80))
     T0 = counters["T"]
     assert msc.SIGNALS.first == signal.SIGINT and 80 <= T0 < 200, T0
     rates = []                                               # (network size, rate) of each RMSProp step
@@ -1256,9 +1278,9 @@ def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, mo
 
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 0.5)
     monkeypatch.setattr(msc, "TICK_SECONDS", 0.02)            # a timer never started again would save every tick
-    saves, save = [], msc.save_checkpoint
-    monkeypatch.setattr(msc, "save_checkpoint", lambda run: (saves.append(time.time()), save(run))[1])
-    counters, run = msc.train(config, make_env=SlowEnv)
+    saves, save = [], msc.Training.save
+    monkeypatch.setattr(msc.Training, "save", lambda run: (saves.append(time.time()), save(run))[1])
+    counters, run = train(config, make_env=SlowEnv)
     during = sorted(seen.values())
     assert len(during) >= 2 and 0 < during[0] < during[-1] < counters["T"], (during, counters)
     gaps = np.diff(saves[:-1])                                # the timed ones; the last is the end's
@@ -1271,13 +1293,13 @@ def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, mo
         assert torch.equal(state["params"][name], run.shared[name])
         assert torch.equal(state["rmsprop_g"][name], run.optimizers[name].g) and state["rmsprop_g"][name].sum() > 0
     assert sorted(state["rng_states"]) == [0, 1, 2, 3] and 0 < state["elapsed"] < 120
-    for i, generator in run.generators.items():               # each thread's action sampling goes on from there
+    for i, generator in run.crew.generators.items():               # each thread's action sampling goes on from there
         assert torch.equal(state["rng_states"][i], generator.get_state())
     monkeypatch.setattr(msc, "CHECKPOINT_SECONDS", 300.0)     # the default: none within a short run
     seen.clear()
     config = tiny_config(tmp_path, "--steps", "100", name="default")
     where[0] = os.path.join(config["run_dir"], "checkpoint.pt")
-    msc.train(config, make_env=SlowEnv)
+    train(config, make_env=SlowEnv)
     assert not seen
 
 
@@ -1297,12 +1319,12 @@ def test_committed_agents_still_load_and_play_the_episodes_they_played_before():
     agents = glob.glob(os.path.join(HERE, "results", "**", "agent.pt"), recursive=True)
     assert len(agents) >= 5, agents
     for path in agents:                              # written by commits from 79a8258 on
-        state = msc.load_checkpoint(path)
+        state = msc.Training.load(path)
         local = msc.local_network(state["config"]["tasks"])
         for name, flat in local.flat.items():        # the same flat layout: perception, then each head
             flat.copy_(state["params"][name])
-    state = msc.load_checkpoint(os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt"))
-    played = msc.evaluate(state, 2, seed=100, threads=2)
+    played = msc.evaluate(agent(os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt")), 2,
+                          seed=100, threads=2)
     # what d83bcae played with this agent (--eval ... --episodes 2 --seed 100): episode by episode
     assert [(r["length"], r["kills"], r["items"]) for r in played] == [(743, 5.0, 3.0), (873, 8.0, 0.0)]
     assert [r["reward"] for r in played] == pytest.approx([4.42, 6.00])
@@ -1395,11 +1417,11 @@ def test_eval_table_and_plot_on_a_tiny_run(tmp_path, small_run, monkeypatch, cap
 def test_status_line_shows_fraction_done_and_time_left_from_the_last_minute(monkeypatch):
     monkeypatch.setattr(msc.time, "time", lambda: 1000.0)
     # s with c, a thread each: Threshold 1,000 each, 2,000 steps in all; T, T_s and T_c all different
-    run = msc.Run("run", CueEnv, msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "c", "--steps", "1000",
+    run = msc.Training(msc.make_config(msc.parse_args(["--target", "s", "--subtasks", "c", "--steps", "1000",
                                                                   "--threads", "2"])))
     run.counters.update(T=500, s=300, c=200)
     # 300 steps in the last 60 s (5/s): 1500 left take 300 s; the last 10 s ran at 50/10 = 5 steps/s too
-    line, point, curves = msc.status_line(run, 900.0, [(940.0, 200), (990.0, 450)])
+    line, point, curves = run.status(900.0, [(940.0, 200), (990.0, 450)])
     assert point == (1000.0, 500)
     assert "T=500 25.0% 5m00s left 5 steps/s 20 frames/s" in line, line
     assert "| s: T_i=300 lr=7.03e-03 R=- | c: T_i=200 lr=8.02e-03 R=-" in line, line
@@ -1446,7 +1468,7 @@ def test_a_battle_episode_is_logged_with_its_measures(tmp_path):
     config = msc.make_config(msc.parse_args(["--target", "battle", "--subtasks", "none", "--threads", "1",
                                              "--steps", "250", "--run-dir", str(tmp_path / "battle")]))
     os.makedirs(config["run_dir"])
-    msc.train(config, make_env=ShortBattle)
+    train(config, make_env=ShortBattle)
     rows = list(csv.DictReader(open(tmp_path / "battle" / "episodes.csv")))
     assert len(rows) >= 2 and all(int(r["length"]) <= 100 for r in rows)
     assert all(r["kills"] != "" and r["items"] != "" and r["health"] != "" and r["medkits"] == "" for r in rows)
@@ -1552,8 +1574,7 @@ def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, mak
 def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
     torch.manual_seed(2)
     net = msc.MasterSlaveNet({"s": 6})
-    state = {"config": {"target": "s", "tasks": ["s"]},
-             "params": {k: v.clone() for k, v in msc.parameter_groups(net).items()}}
+    state = types.SimpleNamespace(config={"target": "s", "tasks": ["s"]}, shared=msc.parameter_groups(net))
     one = msc.evaluate(state, 3, seed=3, threads=1)
     three = msc.evaluate(state, 3, seed=3, threads=3)
     assert one == three and [r["episode"] for r in one] == [1, 2, 3]
@@ -1765,10 +1786,10 @@ def test_second_ctrl_c_exits_at_once_and_keeps_the_checkpoint(tmp_path, when):
     run_dir = tmp_path / "twice"
     # while stopping: the last checkpoint takes 5 s to write, so that the second Ctrl-C lands before it is; after
     # the checkpoint: the trainer lingers 30 s after it, so that only the second Ctrl-C can end it within 2 s
-    patch = ("import time; train = msc_a3c.train; "
-             "msc_a3c.train = lambda *a, **k: (train(*a, **k), time.sleep(30))[0]") if when == "after the checkpoint" \
-        else ("import time; save = msc_a3c.save_checkpoint; "
-              "msc_a3c.save_checkpoint = lambda run: (time.sleep(5), save(run))[1]")
+    patch = ("import time; end = msc_a3c.Training.end; "
+             "msc_a3c.Training.end = lambda run: (end(run), time.sleep(30))[0]") if when == "after the checkpoint" \
+        else ("import time; save = msc_a3c.Training.save; "
+              "msc_a3c.Training.save = lambda run: (time.sleep(5), save(run))[1]")
     proc = start_training(run_dir, threads="3", patch=patch)
     engines = engine_pids(proc.pid)
     proc.send_signal(signal.SIGINT)
@@ -1956,7 +1977,7 @@ def csv_episodes(rows, task):
 
 def test_a_trainer_killed_after_its_checkpoint_resumes_with_no_row_of_the_future_it_lost(tmp_path):
     run_dir = tmp_path / "killed"
-    once = ("save = msc_a3c.save_checkpoint; msc_a3c.CHECKPOINT_SECONDS = 1; msc_a3c.save_checkpoint = "
+    once = ("save = msc_a3c.Training.save; msc_a3c.CHECKPOINT_SECONDS = 1; msc_a3c.Training.save = "
             "lambda run: (setattr(msc_a3c, 'CHECKPOINT_SECONDS', 1e9), save(run))[1]")   # one timed checkpoint
     proc = start_training(run_dir, patch=once, extra=["--tensorboard"])
     wait_for(lambda: (run_dir / "checkpoint.pt").exists(), what="the timed checkpoint")
