@@ -920,8 +920,7 @@ def duration(seconds):
 
 # --- One training: its folder, Algorithm 1's globals and threads, status line, checkpoints and files ---------
 class Training:
-    """One training from start to end: actor_learner's `run` (Algorithm 1's globals, and its crew's slots, stop and
-    lock), its status line and files. new() or resume() make one from the command line, learn() runs it."""
+    """One training, start to end: actor_learner's `run` (Algorithm 1's globals), its crew, status line and files."""
 
     def __init__(self, config, make_env=None, state=None, threads=None, body=actor_learner, lock_file=None,
                  name="run"):
@@ -932,8 +931,7 @@ class Training:
         self.optimizers = {network: SharedRMSProp(flat) for network, flat in self.shared.items()}
         for network, flat in self.shared.items() if state else ():
             flat.copy_(state["params"][network])
-            if "rmsprop_g" in state:                         # an agent.pt keeps the weights alone
-                self.optimizers[network].g.copy_(state["rmsprop_g"][network])
+            self.optimizers[network].g.copy_(state["rmsprop_g"][network])
         self.counters = {"T": 0, **{t: 0 for t in tasks}, **state.get("counters", {})}
         self.thresholds = config["thresholds"]
         self.schedules = config.get("schedules") or schedules(config)   # kept by a resume's --steps
@@ -960,16 +958,16 @@ class Training:
         lock = lock_run_folder(folder)
         engines_ready(args, undo=lambda: (os.remove(lock.name), os.rmdir(folder)))
         write_whole(os.path.join(folder, CONFIG_FILE), json.dumps(config, indent=2).encode())
-        return cls(config, lock_file=lock)
+        return cls.announced(config, None, lock)
 
     @classmethod
     def resume(cls, args):
         """--resume: the run from its checkpoint (or config.json: T = 0), its --steps extended -> None if finished."""
         folder = args.resume
-        if args.task:
-            fail("--task cannot be given with --resume; the run keeps its own task definitions")
         path, config_path = os.path.join(folder, CHECKPOINT_FILE), os.path.join(folder, CONFIG_FILE)
         lock = lock_run_folder(folder) if os.path.isfile(path) or os.path.isfile(config_path) else None   # first:
+        if args.task:
+            fail("--task cannot be given with --resume; the run keeps its own task definitions")
         state = cls.load(path) if os.path.isfile(path) or not os.path.isfile(config_path) else None   # a busy run
         config = dict(state["config"]) if state else run_config(folder)                  # is not read half-written
         restore_tasks(config)                                # (load's did it already: the same definitions)
@@ -993,6 +991,15 @@ class Training:
         stop_point()
         engines_ready(args)
         write_whole(config_path, json.dumps(config, indent=2).encode())   # its resumes counted, its --steps
+        return cls.announced(config, state, lock)
+
+    @classmethod
+    def announced(cls, config, state, lock):
+        """The run's first line, said before its networks compile (a stop then leaves its folder named), -> it."""
+        rates = " ".join(f"eta_{t}={lr:.2e}" for t, lr in config["lr_heads"].items())
+        print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(config['thread_tasks']))}  eta^p="
+              f"{config['lr_perception']:.2e}  {rates}" + (f"  resumed at T={state['counters']['T']}" if state
+                                                           else "") + f"  {compiled_path()}", flush=True)
         return cls(config, state=state, lock_file=lock)
 
     @staticmethod
@@ -1003,20 +1010,16 @@ class Training:
 
     def learn(self):
         """Algorithm 1 on the crew's threads; the status line, timed checkpoints, episodes.csv -> the counters."""
-        rates, config = " ".join(f"eta_{t}={lr:.2e}" for t, lr in self.config["lr_heads"].items()), self.config
-        print(f"run folder: {config['run_dir']}  threads: {dict(collections.Counter(self.crew.threads))}  eta^p="
-              f"{config['lr_perception']:.2e}  {rates}" + (f"  resumed at T={self.counters['T']}" if config["resumes"]
-                                                           else "") + f"  {compiled_path()}", flush=True)
-        start, kept = dict(self.counters), self.cut_episodes()
-        csv_file = open(os.path.join(self.config["run_dir"], EPISODES_FILE), "a", newline="")
-        writer = csv.DictWriter(csv_file, CSV_FIELDS)
-        if csv_file.tell() == 0:                          # a new file (a resumed run appends to its own)
-            writer.writeheader()
-        board = live_curves(self, start, kept) if self.config.get("tensorboard") else None
-        self.log, now = (csv_file, writer, board), time.time()
-        self.begun, self.checkpointed = (now, start["T"]), now
-        self.history = collections.deque([self.begun], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
         try:
+            start, kept = dict(self.counters), self.cut_episodes()
+            csv_file = open(os.path.join(self.config["run_dir"], EPISODES_FILE), "a", newline="")
+            writer = csv.DictWriter(csv_file, CSV_FIELDS)
+            if csv_file.tell() == 0:                      # a new file (a resumed run appends to its own)
+                writer.writeheader()
+            board = live_curves(self, start, kept) if self.config.get("tensorboard") else None
+            self.log, now = (csv_file, writer, board), time.time()
+            self.begun, self.checkpointed = (now, start["T"]), now
+            self.history = collections.deque([self.begun], maxlen=int(ETA_WINDOW / STATUS_SECONDS) + 1)
             run_workers(self.crew, self.tick, self.end)
         finally:                             # the folder free again: a caller's resume in this process may lock it
             self.lock_file and self.lock_file.close()
@@ -1040,8 +1043,7 @@ class Training:
 
     def end(self):
         """The last checkpoint, and the closing lines; a signal while it is written comes after the run's end."""
-        heard = SIGNALS.first
-        csv_file, _, board = self.log
+        heard, (csv_file, _, board) = SIGNALS.first, self.log
         with self.lock:
             self.log = None
         for file in [csv_file, *(board or {}).values()]:
@@ -1226,13 +1228,13 @@ def engines_ready(args, undo=lambda: None):
 
 
 # --- 4.5 Evaluation: play a trained agent on its target task ---------------
-def evaluate(agent, episodes, seed, make_env=None, record=None, threads=1):
-    """A trained agent's target played `episodes` times, each from its own seed, on `threads` games -> the outcomes."""
+def evaluate(state, episodes, seed, make_env=None, record=None, threads=1):
+    """The checkpoint's target played `episodes` times, each from its own seed, on `threads` games -> the outcomes."""
     # record: a list receiving (screen, episode, step, reward so far, measures) of every screen seen (one game).
-    task = agent.config["target"]
+    task = state["config"]["target"]
     local = local_network([task])                     # compiled like a rollout slot's; only read, by every game
     for name, flat in local.flat.items():
-        flat.copy_(agent.shared[name])
+        flat.copy_(state["params"][name])
     run = types.SimpleNamespace(net=local.net, queue=collections.deque(range(episodes)), claims={},
                                 results=[None] * episodes, record=record)   # episodes to play, in play (by thread)
     run_workers(Crew("evaluation", [task] * threads, functools.partial(play_episodes, run), make_env or DoomTask, seed))
@@ -1285,16 +1287,14 @@ def evaluation_table(args):
         new_path(path, "--out for the evaluation table")
     stop_point()
     engines_ready(args)
-    agents = [Training(state["config"], state=state, threads=[]) for state in states]
-    seed = 1 if args.seed is None else args.seed
-    task = agents[0].config["target"]
+    seed, task = 1 if args.seed is None else args.seed, states[0]["config"]["target"]
     measures = ["reward", "length", *sorted(TASKS[task]["measures"], key=("kills", "items", "medkits", "health").index)]
     rows, played, screens = [], [], None if record is None else []
     games = 1 if record is not None else min(args.threads or CORES, episodes)   # --record: one game, in order
-    for path, agent in zip(paths, agents):
-        results = evaluate(agent, episodes, seed, record=screens, threads=games)
-        row = {"checkpoint": path, "target": task, "subtasks": "+".join(agent.config["subtasks"]) or "none",
-               "steps": agent.counters["T"], "episodes": episodes}
+    for path, state in zip(paths, states):
+        results = evaluate(state, episodes, seed, record=screens, threads=games)
+        row = {"checkpoint": path, "target": task, "subtasks": "+".join(state["config"]["subtasks"]) or "none",
+               "steps": state["counters"]["T"], "episodes": episodes}
         played += [{"checkpoint": path, "episode": r["episode"], "seed": r["seed"], **{m: r[m] for m in measures}}
                    for r in results]
         for m in measures:
@@ -1549,10 +1549,10 @@ def parse_args(argv):
         fail("--tensorboard goes with a training run or --resume")
     if args.tensorboard:
         optional("torch.utils.tensorboard", "--tensorboard", "tensorboard")
-    if args.plot and not args.out:
-        fail("--plot needs --out FILE.png")
     if args.plot:
         optional("matplotlib", "--plot", "matplotlib")
+    if args.plot and not args.out:
+        fail("--plot needs --out FILE.png")
     return args
 
 
@@ -1660,7 +1660,7 @@ def resume(args):
 
 
 # One function a command, taking the parsed arguments; a new mode is an argument of parse_args and an entry here.
-COMMANDS = {"plot": lambda args: plot_runs(args.plot, args.out), "eval": evaluation_table, "benchmark": benchmark,
+COMMANDS = {"eval": evaluation_table, "plot": lambda args: plot_runs(args.plot, args.out), "benchmark": benchmark,
             "resume": resume, "train": lambda args: Training.new(args).learn()}
 
 

@@ -116,12 +116,6 @@ def train(config, make_env=None, state=None):
         return dict(run.counters), run
 
 
-def agent(path):
-    """A checkpoint as --eval plays it."""
-    state = msc.Training.load(path)
-    return msc.Training(state["config"], state=state, threads=[])
-
-
 def tiny_config(tmp_path, *extra, name="run"):
     args = msc.parse_args(["--target", "c", "--subtasks", "s", "--threads", "4", "--steps", "200",
                            "--run-dir", str(tmp_path / name), "--lr-perception", "5e-3", "--lr-heads", "5e-3",
@@ -688,8 +682,8 @@ def test_master_slave_run_learns_the_cue_task(tmp_path):
     counters, _ = train(config, make_env=CueEnv)
     assert counters["c"] > 2000 and counters["s"] > 2000
     assert counters["T"] == counters["c"] + counters["s"]
-    rewards = [r["reward"] * 0.01 for r in msc.evaluate(agent(os.path.join(config["run_dir"], "checkpoint.pt")), 50,
-                                                         seed=123, make_env=CueEnv)]
+    state = msc.Training.load(os.path.join(config["run_dir"], "checkpoint.pt"))
+    rewards = [r["reward"] * 0.01 for r in msc.evaluate(state, 50, seed=123, make_env=CueEnv)]
     random_policy = CueEnv.LENGTH / 3
     assert np.mean(rewards) > 2 * random_policy, np.mean(rewards)
 
@@ -1323,8 +1317,8 @@ def test_committed_agents_still_load_and_play_the_episodes_they_played_before():
         local = msc.local_network(state["config"]["tasks"])
         for name, flat in local.flat.items():        # the same flat layout: perception, then each head
             flat.copy_(state["params"][name])
-    played = msc.evaluate(agent(os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt")), 2,
-                          seed=100, threads=2)
+    state = msc.Training.load(os.path.join(HERE, "results", "learning", "runs", "battle-seed1", "agent.pt"))
+    played = msc.evaluate(state, 2, seed=100, threads=2)
     # what d83bcae played with this agent (--eval ... --episodes 2 --seed 100): episode by episode
     assert [(r["length"], r["kills"], r["items"]) for r in played] == [(743, 5.0, 3.0), (873, 8.0, 0.0)]
     assert [r["reward"] for r in played] == pytest.approx([4.42, 6.00])
@@ -1574,7 +1568,8 @@ def test_bad_task_definitions_exit_2_with_one_line_before_any_game(tmp_path, mak
 def test_eval_plays_the_same_episodes_on_one_game_and_on_three():
     torch.manual_seed(2)
     net = msc.MasterSlaveNet({"s": 6})
-    state = types.SimpleNamespace(config={"target": "s", "tasks": ["s"]}, shared=msc.parameter_groups(net))
+    state = {"config": {"target": "s", "tasks": ["s"]},
+             "params": {k: v.clone() for k, v in msc.parameter_groups(net).items()}}
     one = msc.evaluate(state, 3, seed=3, threads=1)
     three = msc.evaluate(state, 3, seed=3, threads=3)
     assert one == three and [r["episode"] for r in one] == [1, 2, 3]
