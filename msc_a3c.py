@@ -964,10 +964,10 @@ class Training:
     def resume(cls, args):
         """--resume: the run from its checkpoint (or config.json: T = 0), its --steps extended -> None if finished."""
         folder = args.resume
+        if args.task:                                        # refused before its lock file is touched
+            fail("--task cannot be given with --resume; the run keeps its own task definitions")
         path, config_path = os.path.join(folder, CHECKPOINT_FILE), os.path.join(folder, CONFIG_FILE)
         lock = lock_run_folder(folder) if os.path.isfile(path) or os.path.isfile(config_path) else None   # first:
-        if args.task:
-            fail("--task cannot be given with --resume; the run keeps its own task definitions")
         state = cls.load(path) if os.path.isfile(path) or not os.path.isfile(config_path) else None   # a busy run
         config = dict(state["config"]) if state else run_config(folder)                  # is not read half-written
         restore_tasks(config)                                # (load's did it already: the same definitions)

@@ -1297,6 +1297,15 @@ def test_a_checkpoint_is_written_on_its_timer_while_the_run_goes_on(tmp_path, mo
     assert not seen
 
 
+def test_resume_with_a_task_is_refused_before_its_lock_file_is_touched(tmp_path, small_run, capsys):
+    run_dir = copy_of(small_run, tmp_path)
+    lock = os.path.join(run_dir, "trainer.lock")
+    with open(lock, "w") as f:
+        f.write("12345\n")                                    # the pid another trainer left there
+    assert msc.main(["--resume", run_dir, "--task", f"d={HERE}/scenarios/s.cfg"]) == 2
+    assert "--task cannot be given with --resume" in capsys.readouterr().err and open(lock).read() == "12345\n"
+
+
 def test_resuming_a_finished_run_says_so_and_changes_nothing_but_its_lock(tmp_path, small_run, capsys):
     run_dir = copy_of(small_run, tmp_path)
     before = {name: open(os.path.join(run_dir, name), "rb").read() for name in os.listdir(run_dir)}
