@@ -585,12 +585,13 @@ def engines_where(match):
     """The vizdoom engines (Linux) whose environment and +viz_instance_id pass match -> pid -> (start time, id)."""
     engines = {}
     for pid in filter(str.isdigit, os.listdir("/proc") if os.path.isdir("/proc") else ()):   # none: not Linux
-        with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as cmdline, \
-                open(f"/proc/{pid}/environ", "rb") as env:
-            started, words = start_time(pid), cmdline.read().split(b"\0")
-            instance = words[words.index(b"+viz_instance_id") + 1].decode()
-            if os.path.basename(words[0]) == b"vizdoom" and match(env.read().split(b"\0"), instance):
-                engines[int(pid)] = (started, instance)
+        with contextlib.suppress(OSError, ValueError, IndexError), open(f"/proc/{pid}/cmdline", "rb") as cmdline:
+            words = cmdline.read().split(b"\0")
+            instance = words[words.index(b"+viz_instance_id") + 1].decode()   # ValueError: no engine's
+            if os.path.basename(words[0]) == b"vizdoom":                       # only an engine's environment is read
+                with open(f"/proc/{pid}/environ", "rb") as env:
+                    if match(env.read().split(b"\0"), instance):
+                        engines[int(pid)] = (start_time(pid), instance)
     return engines
 
 
@@ -1500,10 +1501,10 @@ positive_float = number(float, lambda v: v > 0 and math.isfinite(v), "a positive
 non_negative_float = number(float, lambda v: v >= 0 and math.isfinite(v), "a number >= 0")
 
 
-def parse_args(argv):
+def parse_args(argv, command_line=False):
     parser = argparse.ArgumentParser(description="Master-Slave Curriculum A3C on ViZDoom.")
     parser.error = fail   # one line and exit status 2, for every bad argument
-    parser.set_defaults(command_line=False)   # main's: its own process, which starts an engine cleaner
+    parser.set_defaults(command_line=command_line)   # main's own process: it starts an engine cleaner
     parser.add_argument("--target", help=f"master task: {', '.join(TASKS)} or a --task (default battle)")
     parser.add_argument("--subtasks", help="comma-separated slave tasks (default c,cn,s); '' or none: plain A3C")
     parser.add_argument("--task", action="append", default=[], metavar="NAME=PATH.cfg[:SCALE][:pickups=REWARD]",
@@ -1671,8 +1672,7 @@ def main(argv=None):
         for s in STOP_SIGNALS:
             signal.signal(s, on_signal)
     try:
-        args = parse_args(sys.argv[1:] if argv is None else argv)
-        args.command_line = argv is None
+        args = parse_args(sys.argv[1:] if argv is None else argv, command_line=argv is None)
         COMMANDS[next((name for name in COMMANDS if getattr(args, name, None) is not None), "train")](args)
         stop_point()                          # a stop no phase looked for (in --plot, say)
         return 0

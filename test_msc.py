@@ -2130,7 +2130,8 @@ def test_no_engine_or_shared_memory_outlives_a_hard_death(tmp_path, command, dea
                 found = engine_pids(proc.pid)
                 files, engines = shared_memory_of(found), found
             time.sleep(0.001)
-        assert len(engines) >= 2 and any(map(os.path.exists, files)), (engines, files)   # the queues (memory: later)
+        assert len(engines) >= 2 and all(os.path.exists(f) for f in files if "/ViZDoomMQ" in f), (engines, files)
+        # each engine's two message queues exist at its birth; its shared memory comes later, in its start
         HARD_DEATH[death](proc)
         proc.wait(left(30))
         died = time.time()
